@@ -266,6 +266,7 @@ class TapBus(can.BusABC):
         self._held: deque = deque()  # (release_s, msg) for delay
         self.corrupted: list[bytes] = []  # payloads put on the bus with a corrupted CRC
         self.first_brake_s: float | None = None
+        self.on_hold = None  # callback(release_s) when a frame is held (the delay line's wake-up)
         super().__init__(channel=self.channel_info)
 
     # -- transmit ----------------------------------------------------------------------------
@@ -287,7 +288,7 @@ class TapBus(can.BusABC):
                     bf.applied += 1
             if delay > 0 or self._held:
                 # nothing overtakes a held frame: the transmit queue stays in order
-                self._held.append((now + delay, msg))
+                self._hold(now + delay, msg)
                 return
             self._put(msg, timeout)
             return
@@ -328,9 +329,14 @@ class TapBus(can.BusABC):
         if corrupted:
             self.corrupted.append(bytes(data))
         if delay > 0 or self._held:
-            self._held.append((now + delay, out))
+            self._hold(now + delay, out)
             return
         self._put(out, timeout)
+
+    def _hold(self, release_s: float, msg: can.Message) -> None:
+        self._held.append((release_s, msg))
+        if self.on_hold is not None:
+            self.on_hold(release_s)
 
     def _put(self, msg: can.Message, timeout: float | None) -> None:
         self.inner.send(msg, timeout)
@@ -349,6 +355,11 @@ class TapBus(can.BusABC):
     @property
     def held(self) -> int:
         return len(self._held)
+
+    @property
+    def next_release_s(self) -> float | None:
+        """When the first frame held now is due (None: nothing held)."""
+        return self._held[0][0] if self._held else None
 
     @property
     def release_end_s(self) -> float | None:
@@ -402,6 +413,11 @@ class RogueSender:
         self.period_s = period_s
         self._next_s = start_s + period_s / 2
         self._counter = 8
+
+    @property
+    def next_s(self) -> float:
+        """When the next frame is due."""
+        return self._next_s
 
     def tick(self, now_s: float) -> bool:
         """Send the frame that is due; True when one was sent."""

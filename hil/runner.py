@@ -1,31 +1,30 @@
 """The closed-loop HIL runner: world -> sensor -> real perception -> real actuation -> CAN -> ECU
--> CAN -> world, on a fixed-step simulated clock.
+-> CAN -> world, on one simulated clock.
 
-Where this sits: the top of the bench; it wires everything and owns the clock. Per run::
+Where this sits: the top of the bench. :func:`run` builds the bus (:mod:`hil.bus`, the one place
+virtual and SocketCAN differ), the recorder and the nodes (:mod:`hil.nodes`, whose rates and
+order live in one table, ``hil.nodes.RATES``), and one :class:`hil.clock.Scheduler` steps them
+from due event to due event. The world integrates the ego at its fixed step (1 ms) between
+events with the deceleration the vehicle last read from the bus. Per run::
 
-    World (1 ms step) --capture @30 fps--> sensor (objects | render) --latency-->
-      PerceptionBackend.update(dets, t_capture, frame)  (tracking, motion, brake light, risk)
-      --> Supervisor.update(risk)  --> SimulatedPwm (second channel)
-                                   --> BrakeRequester(scheduling="manual") --TapBus(faults)--+
-    Supervisor.tick every supervisor_tick_s (watchdog, heartbeat, requester.tick)           |
-                                                                                            v
-    CAN bus (python-can virtual channel "vcas-hil-<uuid>", or socketcan vcan0) <-------------+
-      EcuNode(BrakeEcu).tick every ecu_tick_s  <-- VCAS_BRAKE_REQUEST, VEHICLE_DYNAMICS
-      --> BRAKE_ECU_STATUS --> VehicleNode (the world's own bus) --> ego deceleration
-      VehicleNode publishes VEHICLE_DYNAMICS every 10 ms
-      Recorder (listen-only bus) --> trace.log (simulated time stamps), counts, E2E check
+    camera @30 fps --latency--> perception (PerceptionBackend -> Supervisor.update) --+
+    gateway @10 ms (Supervisor.tick: requests, heartbeat)  ---------- CAN ------------+
+    ecu @10 ms + 5 ms phase (EcuNode(BrakeEcu), or a `vcas ecu` process on socketcan) |
+    vehicle @10 ms (VEHICLE_DYNAMICS)                                                 |
+    bus-read after every instant with a frame: vehicle <- BRAKE_ECU_STATUS (ACTUAL_DECEL),
+      recorder -> trace (simulated time stamps), counts, E2E check
+    sampler @10 ms (report.png series); world @1 ms (ego motion, contact, the run's end)
 
 Every node has its own bus object, each wrapped in a counting :class:`hil.faults.TapBus`; the
-loop is closed only through frames on the bus. On a virtual bus every bus object is opened with
-``preserve_timestamps=True`` so frames carry the simulated time their sender stamped (the ECU's
-request-rate check uses them). With ``socketcan`` the ECU is a separate ``vcas ecu`` process on
-the wall clock, so the run is paced in real time and trace stamps are kernel time minus the
-start of the run.
+loop is closed only through frames on the bus. On a virtual bus every bus object keeps the
+simulated time its sender stamped (the ECU's request-rate check uses them). With ``socketcan``
+the ECU is a separate ``vcas ecu`` process on the wall clock, so the run is paced in real time
+and trace stamps are kernel time minus the start of the run.
 
-Order within one step at time t (all at t): fault schedule; camera capture; delivery of frames
-whose latency has elapsed -> perception -> ``Supervisor.update``; ``Supervisor.tick`` (when due);
-second sender; delayed frames released; ECU tick (when due); vehicle reads status and applies
-ACTUAL_DECEL, publishes dynamics (when due); recorder drain; world step to t + dt.
+Order within one instant t: the order of ``hil.nodes.RATES`` (fault schedule; camera capture;
+perception of the frames whose latency has elapsed; gateway tick; second sender; delayed frames
+released; ECU tick; vehicle dynamics; bus read; sampler), then the world's outcome check and its
+step to the next tick.
 
 When a run ends: ``after_contact_s`` after a contact; a false-activation case
 (``expect_brake=False``) otherwise at ``duration_s``. An AEB test (``expect_brake``) ends
@@ -37,8 +36,12 @@ hard stop only for false-activation cases (and for AEB runs no longer closing).
 
 After that the gateway shuts down and the tail runs (world frozen, outcome measured): every other
 node keeps its cycle until the recording stops, ``tail_s`` later, or with a ``delay`` fault once
-the frames still held are on the bus, plus ``tail_s``. The report.png series are sampled to the
-end of the recording.
+the frames still held are on the bus, plus ``tail_s``; the bus is read on every tick of the tail.
+The report.png series are sampled to the end of the recording.
+
+Ctrl-C (SIGINT) ends a run cleanly: the trace is flushed and closed with every frame recorded up
+to then, the gateway shut down, the ECU process stopped, and :class:`RunInterrupted` (a
+``KeyboardInterrupt``) says when; no report is written.
 """
 from __future__ import annotations
 
@@ -46,32 +49,29 @@ import dataclasses
 import json
 import logging
 import math
-import os
-import re
 import signal
-import subprocess
-import sys
+import threading
 import time
-import uuid
 from dataclasses import dataclass, field, replace
 from pathlib import Path
 
-import can
 import numpy as np
 
-from actuation.command import RequestMode
 from dbc import load_database
+from hil import nodes as N
+from hil.bus import BenchError, BusSpec, open_bench_bus, parse_bus
+from hil.clock import Pacer, Scheduler, SimClock
 from hil.faults import FaultPlan, RogueSender, TapBus
 from hil.report import build_report, write_plot
 from hil.scenarios import Scenario
-from hil.sensors import LatencyLine, ObjectsSensor, SensorConfig
+from hil.sensors import SensorConfig
+from hil.timeline import Events, Timeline
 from hil.trace import Recorder, trace_name_problem
 from hil.world import VehicleNode, World
 from vcas.errors import UserError
-from vcas.types import Detections
 
-__all__ = ["BenchConfig", "BusSpec", "RunOptions", "SimClock", "check_out_dir", "make_out_dir",
-           "parse_bus", "run"]
+__all__ = ["BenchConfig", "BenchError", "BusSpec", "RunInterrupted", "RunOptions", "SimClock",
+           "check_out_dir", "make_out_dir", "parse_bus", "run"]
 
 log = logging.getLogger(__name__)
 
@@ -79,8 +79,13 @@ SENSORS = ("objects", "render")
 SCORERS = ("ttc", "paper")
 
 
-class BenchError(UserError):
-    exit_code = 1
+class RunInterrupted(KeyboardInterrupt):
+    """Ctrl-C during a run: the trace is closed and readable up to ``t_s``."""
+
+    def __init__(self, t_s: float, trace: Path | None) -> None:
+        super().__init__(f"interrupted at t={t_s:.3f} s (simulated)")
+        self.t_s = t_s
+        self.trace = trace
 
 
 @dataclass(frozen=True, slots=True)
@@ -124,31 +129,6 @@ class BenchConfig:
 
 
 @dataclass(frozen=True, slots=True)
-class BusSpec:
-    interface: str = "virtual"  # "virtual" | "socketcan"
-    channel: str | None = None  # None: a fresh "vcas-hil-<uuid>" virtual channel
-
-    @property
-    def label(self) -> str:
-        return f"{self.interface}:{self.channel}" if self.channel else self.interface
-
-
-def parse_bus(text: str | None = None, interface: str | None = None,
-              channel: str | None = None) -> BusSpec:
-    """``--bus virtual|socketcan:vcan0`` or ``-i IFACE -c CHANNEL`` (the latter wins)."""
-    if interface is None and text:
-        interface, _, ch = text.partition(":")
-        channel = channel or (ch or None)
-    interface = (interface or "virtual").strip()
-    if interface not in ("virtual", "socketcan"):
-        raise UserError(f"--bus: the HIL bench runs on 'virtual' or 'socketcan:CHANNEL', got "
-                         f"'{interface}'")
-    if interface == "socketcan" and not channel:
-        raise UserError("--bus socketcan needs a channel, e.g. socketcan:vcan0")
-    return BusSpec(interface, channel)
-
-
-@dataclass(frozen=True, slots=True)
 class RunOptions:
     scenario: Scenario
     out_dir: Path
@@ -169,101 +149,60 @@ class RunOptions:
             raise UserError(f"--sensor must be one of {', '.join(SENSORS)}, got '{self.sensor}'")
 
 
-class SimClock:
-    """The bench's clock: every component is given this instead of ``time.monotonic``."""
-
-    __slots__ = ("now",)
-
-    def __init__(self) -> None:
-        self.now = 0.0
-
-    def __call__(self) -> float:
-        return self.now
-
-
-def _every(period_s: float, step_s: float) -> int:
-    n = int(round(period_s / step_s))
-    if n < 1 or abs(n * step_s - period_s) > 1e-9:
-        raise UserError(f"period {period_s} s is not a multiple of the step {step_s} s")
-    return n
-
-
-# -- perception front end ----------------------------------------------------------------------
-class _Camera:
-    """Capture -> (latency) -> delivered frame, with the faults that act on cameras."""
-
-    def __init__(self, kind: str, rig, cfg: SensorConfig, faults: FaultPlan, ingest_cfg) -> None:
-        from vcas.ingest import FreezeDetector
-
-        self.kind = kind
-        self.cfg = cfg
-        self.sensor = ObjectsSensor(cfg, rig)
-        self.line = LatencyLine()
-        self.index = 0
-        self.n_cams = len(rig.cameras)
-        period = 1.0 / cfg.fps_hz
-        self.freeze = [FreezeDetector(period, ingest_cfg.freeze_periods) for _ in range(self.n_cams)]
-        freeze = faults.by_name("camera-freeze")
-        self.freeze_at = freeze.at_s if freeze is not None else None
-        self._last = None  # last fresh capture (what a frozen camera repeats)
-        self.renderer = None
-        self.oracle = None
-        if kind == "render":
-            from hil.oracle import OracleDetector
-            from hil.render import SceneRenderer
-
-            self.renderer = SceneRenderer(rig)
-            self.oracle = OracleDetector(self.sensor)
-        self.detector_name = "oracle" if kind == "render" else "objects sensor model"
-
-    def capture(self, t_s: float, ego, tgt, faults: FaultPlan) -> None:
-        """Sample the world now; the frame reaches perception after ``latency_s``."""
-        self.index += 1
-        frozen = self.freeze_at is not None and t_s >= self.freeze_at and self._last is not None
-        if frozen:
-            truths, images, d = self._last
-            # the same boxes, delivered as a new frame (a frozen driver keeps stamping frames)
-            dets = Detections(d.xyxy, d.score, d.class_id, d.class_name, d.camera_id, t_s,
-                              self.index)
-        else:
-            truths = self.sensor.truth(ego, tgt)
-            if self.kind == "render":
-                images = self.renderer.render(ego, tgt)
-            else:
-                # objects mode has no pixels: a per-camera content tag stands in for the image,
-                # new for every fresh frame and repeated by a frozen camera, so ingest's own
-                # FreezeDetector decides staleness exactly as it does on real images
-                i = self.index
-                tag = np.array([[[i & 0xFF, (i >> 8) & 0xFF, (i >> 16) & 0xFF]]], np.uint8)
-                images = [tag] * self.n_cams
-            # the detector's answer is a property of the image: a repeated image repeats it
-            dets = self.sensor.detections(truths, t_s, self.index)
-            self._last = (truths, images, dets)
-        dropout = faults.detector_dropout(t_s)
-        self.line.put(t_s + self.cfg.latency_s, (t_s, self.index, truths, images, dets, dropout))
-
-    def deliver(self, now_s: float):
-        return self.line.pop_ready(now_s)
-
-    def health(self, t_s: float, images) -> tuple[bool, ...]:
-        ok = []
-        for det, img in zip(self.freeze, images):
-            det.on_frame(t_s, img)
-            ok.append(not det.stale(t_s))
-        return tuple(ok)
-
 
 # -- the run -----------------------------------------------------------------------------------
 def run(opts: RunOptions) -> dict:
     """Run one scenario closed-loop; write trace, report.json and (optionally) report.png.
 
-    Returns the report dict. Raises :class:`vcas.errors.UserError` for bad set-ups (one line).
+    Returns the report dict. Raises :class:`vcas.errors.UserError` for bad set-ups (one line),
+    :class:`RunInterrupted` on Ctrl-C (the trace closed, no report).
     """
     wall0 = time.perf_counter()
-    scn = opts.scenario
-    bench = opts.bench
-    # user mistakes first, before anything is made or simulated
-    opts.faults.check_schedule(scn.duration_s, scn.name)
+    app, db = _check(opts)
+    out = Path(opts.out_dir)
+    make_out_dir(out)
+    b = _Bench(opts, app, db, out)
+    try:
+        b.build()
+        sched, bench = b.sched, opts.bench
+        # the nodes, in the order they fire within one instant (hil.nodes.RATES)
+        b.faults = N.FaultSchedule(sched, b.bus, b.ecu_node, opts.faults.by_name("ecu-silent"))
+        b.camera = N.Camera(opts.sensor, b.rig, bench.sensor, opts.faults, app.cameras, sched,
+                            b.world)
+        b.perception = N.Perception(b.camera, b.backend, b.supervisor,
+                                    (bench.sensor.tile_width_px, bench.sensor.tile_height_px))
+        b.gateway = b.every(N.Gateway(b.supervisor))
+        b.rogue = N.SecondSender(sched, b.rogue_sender) if b.rogue_sender is not None else None
+        b.delay = N.DelayLine(sched, b.gw_bus) if b.delayed else None
+        b.ecu = b.every(N.EcuTask(b.ecu_node)) if b.ecu_node is not None else None
+        b.dynamics = b.every(N.Vehicle(b.vehicle, b.world, opts.scenario.accel_pedal_pct))
+        b.bus_read = N.BusRead(b.vehicle, b.recorder)
+        sched.on_activity(b.bus_read)
+        if b.bus.realtime:  # other processes send on their own clock: read the sockets too
+            b.every(b.bus_read, period="bench.socketcan_poll_s")
+        b.sampler = b.every(N.Sampler(b.timeline, b.world, b.perception, b.events, b.bus_read,
+                                      b.pwm))
+        b.start()
+        k_end = b.closed_loop()
+        b.tail(k_end)
+        report = b.report(wall0)
+        if opts.plot:
+            write_plot(out / "report.png", b.timeline, report)
+            report["plot"] = str(out / "report.png")
+        (out / "report.json").write_text(json.dumps(report, indent=2, default=_json_default)
+                                         + "\n")
+        return report
+    except KeyboardInterrupt:
+        t = b.clock.now
+        b.close()
+        raise RunInterrupted(t, b.recorder.path if b.recorder is not None else None) from None
+    finally:
+        b.close()
+
+
+def _check(opts: RunOptions):
+    """User mistakes first, before anything is made or simulated; returns (AppConfig, DBC)."""
+    opts.faults.check_schedule(opts.scenario.duration_s, opts.scenario.name)
     problem = trace_name_problem(opts.trace_name)
     if problem:
         raise UserError(f"--trace {problem}")
@@ -272,320 +211,257 @@ def run(opts: RunOptions) -> dict:
     app = opts.app_config if opts.app_config is not None else AppConfig()
     # the gateway's contract: [can] dbc_path when the config names one (a DBC that breaks the
     # contract is one ContractError line before anything runs); the ECU keeps its own copy
-    db = load_database(app.can.dbc_path)
-    out = Path(opts.out_dir)
-    make_out_dir(out)
-    clock = SimClock()
-    dt = bench.step_s
-    fps = bench.sensor.fps_hz
+    return app, load_database(app.can.dbc_path)
 
-    realtime = opts.realtime or opts.bus.interface == "socketcan"
 
-    buses: list[can.BusABC] = []
-    ecu_proc: subprocess.Popen | None = None
-    recorder: Recorder | None = None
-    supervisor = None
-    try:
-        # -- bus -------------------------------------------------------------------------------
-        if opts.bus.interface == "virtual":
-            channel = opts.bus.channel or f"vcas-hil-{uuid.uuid4().hex[:12]}"
+class _End:
+    """When the closed loop stops (see the module docstring): checked on every world tick."""
 
-            def open_node_bus(rx=None):
-                # no filters here: python-can filters a virtual bus in software, and recv(0)
-                # then returns None at the first filtered frame although matching ones wait
-                # behind it, which would cut every "drain until None" loop short
-                b = can.Bus(interface="virtual", channel=channel, preserve_timestamps=True,
-                            receive_own_messages=False)
-                buses.append(b)
-                return b
-        else:
-            channel = opts.bus.channel
-            from actuation.bus import open_bus
+    def __init__(self, scn: Scenario, bench: BenchConfig, world: World) -> None:
+        self.scn, self.bench, self.world = scn, bench, world
+        dt = bench.step_s
+        self.dt = dt
+        self.n_max = int(round(scn.duration_s / dt))
+        # an AEB test is only over once decided: an ego the AEB left rolling towards the target
+        # (this ego has no driver and does not coast) is followed past duration_s to contact or
+        # stop, up to overrun_max_s
+        self.n_cap = self.n_max + (int(round(bench.overrun_max_s / dt)) if scn.expect_brake else 0)
+        self.stop_at: float | None = None  # set once the outcome is decided
 
-            def open_node_bus(rx=None):
-                b = open_bus("socketcan", channel, can_filters=_filters(rx))
-                buses.append(b)
-                return b
+    def running(self, k: int) -> bool:
+        """Tick k still belongs to the run (checked before its instant)."""
+        if k <= self.n_max:
+            return True
+        w = self.world
+        return k <= self.n_cap and self.stop_at is None and w.ego.speed_mps > w.target.speed_mps
 
-        def _filters(names):
-            if names is None:
-                return None
-            if not names:  # transmit only: accept an id nobody sends (29-bit, never used here)
-                return [{"can_id": 0x1FFFFFFF, "can_mask": 0x1FFFFFFF, "extended": True}]
-            return [{"can_id": db.get_message_by_name(n).frame_id, "can_mask": 0x7FF,
-                     "extended": False} for n in names]
+    def decided(self, t: float) -> bool:
+        """After the instant at t: the outcome is known and its settling time is over."""
+        if self.stop_at is None:
+            w = self.world
+            if w.collision:
+                self.stop_at = t + self.bench.after_contact_s
+            elif self.scn.expect_brake and _outcome_decided(self.scn, w):
+                self.stop_at = t + self.bench.settle_s
+        return self.stop_at is not None and t >= self.stop_at - 1e-9
 
-        rec_bus = open_node_bus()
-        epoch = time.time()
-        if opts.bus.interface == "virtual":
-            # the recorder is drained in every step in which a node sent something, so "now" is
-            # when the frame was on the bus (a sender's own stamp can lag: the requester stamps
-            # an immediate frame with its last tick time)
-            def stamp(msg, now_s):
-                return now_s
-        else:
-            # kernel receive time -> seconds since the recorder started (before the ECU process,
-            # so the trace holds every frame that process ever sent)
-            def stamp(msg, now_s):
-                return max(0.0, msg.timestamp - epoch) if msg.timestamp else \
-                    now_s + recorder.time_offset_s
-        # the virtual channel's name is a per-run rendezvous key ("vcas-hil-<uuid>"); the trace
-        # names the bus "vcas-hil", so traces of two runs compare line by line
-        recorder = Recorder(rec_bus, out / opts.trace_name, db, timestamp=stamp,
-                            channel_name="vcas-hil" if opts.bus.interface == "virtual" else None)
 
+class _Bench:
+    """The parts of one run and the three phases that use them: closed loop, tail, report."""
+
+    def __init__(self, opts: RunOptions, app, db, out: Path) -> None:
+        self.opts, self.app, self.db, self.out = opts, app, db, out
+        self.bench = opts.bench
+        self.clock = SimClock()
+        self.bus = None
+        self.recorder: Recorder | None = None
+        self.supervisor = None
+        self.ecu_node = None
+        self.rogue_sender = None
+        self.closed = False
+        self._rates = None
+
+    def every(self, node, period: str | None = None):
+        """Put ``node`` on the clock at its declared period and phase (``hil.nodes.RATES``)."""
+        per, phase = self._rates[node.name]
+        if period is not None:  # a second, conditional rate of the node (also in RATES)
+            per = float(getattr(self.bench, period.partition(".")[2]))
+        sched = self.sched
+        n = sched.ticks(per)
+        sched.every(node, n, int(round(phase / self.bench.step_s)) % n)
+        return node
+
+    def build(self) -> None:
+        """The bus, the recorder, the gateway, the ECU, perception and the world."""
+        opts, bench, db = self.opts, self.bench, self.db
+        self._rates = N.periods(bench, db)
+        self.bus = open_bench_bus(opts.bus, db, bench.ecu_start_timeout_s)
+        self.realtime = opts.realtime or self.bus.realtime
+        self.pacer = Pacer(bench.realtime_max_lag_s, bench.realtime_sleep_min_s) \
+            if self.realtime else None
+        self.sched = Scheduler(bench.step_s, self.clock, self.pacer)
+        self._build_recorder()
+        self._build_taps()
+        self._build_gateway()
+        self._build_perception()
+
+    def _build_recorder(self) -> None:
+        bus = self.bus
+        self.recorder = Recorder(bus.open(), self.out / self.opts.trace_name, self.db,
+                                 timestamp=bus.stamp, channel_name=bus.trace_channel)
+        self.events = Events()
+        self.timeline = Timeline()
+
+    def _build_taps(self) -> None:
+        opts, bus, clock, db = self.opts, self.bus, self.clock, self.db
         bus_faults = opts.faults.bus_faults
+        self.delayed = any(f.name == "delay" for f in bus_faults)
         # on socketcan each node receives only what it reads (kernel filters, fewer system
         # calls): the gateway and the vehicle the ECU status, the ECU requests and dynamics
-        gw_bus = TapBus(open_node_bus(["BRAKE_ECU_STATUS"]), "gateway", clock=clock, db=db, faults=bus_faults,
-                        seed=bench.sensor.seed + 17)
-        buses.append(gw_bus)
-        veh_bus = TapBus(open_node_bus(["BRAKE_ECU_STATUS"]), "vehicle", clock=clock)
-        buses.append(veh_bus)
-        taps = {"gateway": gw_bus, "vehicle": veh_bus}
-        rogue = None
+        self.gw_bus = bus.adopt(TapBus(bus.open(["BRAKE_ECU_STATUS"]), "gateway", clock=clock,
+                                       db=db, faults=bus_faults, seed=self.bench.sensor.seed + 17))
+        self.veh_bus = bus.adopt(TapBus(bus.open(["BRAKE_ECU_STATUS"]), "vehicle", clock=clock))
+        self.taps = {"gateway": self.gw_bus, "vehicle": self.veh_bus}
         ss = opts.faults.by_name("second-sender")
         if ss is not None:
-            rogue_bus = TapBus(open_node_bus([]), "second-sender", clock=clock)
-            buses.append(rogue_bus)
-            taps["second-sender"] = rogue_bus
-            rogue = RogueSender(rogue_bus, db, ss.at_s)
-
-        ecu_node = None
-        if opts.bus.interface == "virtual":
+            rogue_bus = bus.adopt(TapBus(bus.open([]), "second-sender", clock=clock))
+            self.taps["second-sender"] = rogue_bus
+            self.rogue_sender = RogueSender(rogue_bus, db, ss.at_s)
+        if bus.in_process_ecu:
             from firmware_sim import BrakeEcu
             from firmware_sim.node import EcuNode
 
-            ecu_bus = TapBus(open_node_bus(["VCAS_BRAKE_REQUEST", "VEHICLE_DYNAMICS"]), "ecu",
-                             clock=clock)
-            buses.append(ecu_bus)
-            taps["ecu"] = ecu_bus
-            ecu_node = EcuNode(ecu_bus, BrakeEcu(db), clock=clock)
+            ecu_bus = bus.adopt(TapBus(bus.open(["VCAS_BRAKE_REQUEST", "VEHICLE_DYNAMICS"]),
+                                       "ecu", clock=clock))
+            self.taps["ecu"] = ecu_bus
+            self.ecu_node = EcuNode(ecu_bus, BrakeEcu(db), clock=clock)
 
-        # -- actuation (the real gateway code) -------------------------------------------------
+    def _build_gateway(self) -> None:
+        """The real gateway code: policy, PWM (simulated pin), CAN requester, supervisor."""
         from actuation.can_requester import BrakeRequester
         from actuation.policy import BrakePolicy
         from actuation.pwm import SimulatedPwm
         from actuation.supervisor import Supervisor
 
+        app, clock = self.app, self.clock
         sup_cfg = app.supervisor
         if "frame_rate_hz" not in app.raw("supervisor"):
-            sup_cfg = replace(sup_cfg, frame_rate_hz=fps)
-        requester = BrakeRequester(gw_bus, app.can, db=db, clock=clock, scheduling="manual")
-        pwm = SimulatedPwm(clock)
-        supervisor = Supervisor(BrakePolicy(app.policy), pwm, requester, sup_cfg, clock)
+            sup_cfg = replace(sup_cfg, frame_rate_hz=self.bench.sensor.fps_hz)
+        self.requester = BrakeRequester(self.gw_bus, app.can, db=self.db, clock=clock,
+                                        scheduling="manual")
+        self.pwm = SimulatedPwm(clock)
+        self.supervisor = Supervisor(BrakePolicy(app.policy), self.pwm, self.requester, sup_cfg,
+                                     clock)
 
-        # -- perception (the real back end) ----------------------------------------------------
+    def _build_perception(self) -> None:
+        """The real perception back end, the calibrated rig, the world and the vehicle node."""
         from vcas.backend import PerceptionBackend
 
-        rig = app.calibration.scaled(bench.sensor.tile_width_px, bench.sensor.tile_height_px) \
-            if (app.calibration.cameras[0].width_px, app.calibration.cameras[0].height_px) != \
-            (bench.sensor.tile_width_px, bench.sensor.tile_height_px) else app.calibration
-        backend = PerceptionBackend.from_config(app, fps, scorer=opts.scorer)
-        camera = _Camera(opts.sensor, rig, bench.sensor, opts.faults, app.cameras)
+        app, s = self.app, self.bench.sensor
+        cam0 = app.calibration.cameras[0]
+        self.rig = app.calibration.scaled(s.tile_width_px, s.tile_height_px) \
+            if (cam0.width_px, cam0.height_px) != (s.tile_width_px, s.tile_height_px) \
+            else app.calibration
+        self.backend = PerceptionBackend.from_config(app, s.fps_hz, scorer=self.opts.scorer)
+        self.world = World(self.opts.scenario)
+        self.end = _End(self.opts.scenario, self.bench, self.world)
+        self.vehicle = VehicleNode(self.veh_bus, self.db, hold_s=self.bench.vehicle_hold_s)
+        ev, rec = self.events, self.recorder
+        rec.on_request = lambda t, sig: ev.on_request(t, sig, self.world)
+        rec.on_status = ev.on_status
+        rec.on_heartbeat = ev.on_heartbeat
 
-        world = World(scn)
-        vehicle = VehicleNode(veh_bus, db, hold_s=bench.vehicle_hold_s)
-        timeline = _Timeline()
-        events = _Events()
-        recorder.on_request = lambda t, s: events.on_request(t, s, world)
-        recorder.on_status = events.on_status
-        recorder.on_heartbeat = events.on_heartbeat
+    def start(self) -> None:
+        self.bus.start(self.recorder)
+        if self.pacer is not None:
+            self.pacer.restart()
+        self.loop_wall0 = time.perf_counter()
+        self.loop_cpu0 = time.process_time()
 
-        if opts.bus.interface != "virtual":
-            # started last: while the bench is being built nobody would read the recorder's
-            # socket, and a full socket buffer drops frames
-            ecu_proc = _start_ecu_process(channel, recorder, db, bench.ecu_start_timeout_s)
-
-        n_sup = _every(bench.supervisor_tick_s, dt)
-        n_ecu = _every(bench.ecu_tick_s, dt)
-        ecu_phase = int(round(bench.ecu_phase_s / dt)) % n_ecu
-        n_dyn = _every(db.get_message_by_name("VEHICLE_DYNAMICS").cycle_time / 1000.0, dt)
-        n_sample = _every(bench.sample_period_s, dt)
-        frame_period = 1.0 / fps
-        next_capture = 0.0
-        silent = opts.faults.by_name("ecu-silent")
-        ecu_muted = False
-        delayed = any(f.name == "delay" for f in bus_faults)
-
-        last_risk = None
-        last_info = {}
-        decel = 0.0
-        # socketcan: other processes send on their own clock, so the vehicle and the recorder
-        # also read their sockets on a fixed grid (each read is a system call)
-        n_poll = _every(bench.socketcan_poll_s, dt) if opts.bus.interface != "virtual" else 0
-        stop_at: float | None = None  # set once the outcome is decided
-        n_steps_max = int(round(scn.duration_s / dt))
-        # an AEB test is only over once decided: an ego the AEB left rolling towards the target
-        # (this ego has no driver and does not coast) is followed past duration_s to contact or
-        # stop, up to overrun_max_s
-        n_steps_cap = n_steps_max + (int(round(bench.overrun_max_s / dt)) if scn.expect_brake else 0)
-        wall_start = time.perf_counter()
-        slipped_s = 0.0
-        cpu_start = time.process_time()
-        if ecu_proc is not None:
-            recorder.time_offset_s = time.time() - epoch  # the run's t = 0 in trace time
+    # -- phase 1: the closed loop -----------------------------------------------------------
+    def closed_loop(self) -> int:
+        """Every due instant, and the world between them; returns the last tick of the run."""
+        sched, world, end, read = self.sched, self.world, self.end, self.bus_read
+        dt = self.bench.step_s
         k = 0
-        t = 0.0
-        frames_processed = 0
-        while k <= n_steps_max or (k <= n_steps_cap and stop_at is None
-                                    and world.ego.speed_mps > world.target.speed_mps):
-            t = k * dt
-            clock.now = t
-            if realtime:
-                ahead = wall_start + t - time.perf_counter()
-                if ahead > bench.realtime_sleep_min_s:
-                    time.sleep(ahead)
-                elif ahead < -bench.realtime_max_lag_s:
-                    # behind the wall clock: slip instead of catching up in a burst, which would
-                    # put frames on the bus faster than their cycle time (an ECU on the wall
-                    # clock takes that for a second sender)
-                    wall_start -= ahead
-                    slipped_s -= ahead
-            # faults on a schedule
-            if silent is not None and not ecu_muted and t + 1e-9 >= silent.at_s:
-                ecu_muted = True
-                if ecu_node is not None:
-                    ecu_node.mute(True)
-                elif ecu_proc is not None:
-                    os.kill(ecu_proc.pid, signal.SIGSTOP)
-            busy = False
-            # cameras and perception
-            if t + 1e-9 >= next_capture:
-                camera.capture(t, world.ego, world.target, opts.faults)
-                next_capture += frame_period
-            for t_c, idx, truths, images, dets, dropout in camera.deliver(t):
-                ok = camera.health(t_c, images)
-                supervisor.set_camera_health(ok)
-                frame = None
-                if camera.kind == "render":
-                    from vcas.ingest import stitch
-
-                    frame = stitch(images, (bench.sensor.tile_width_px,
-                                            bench.sensor.tile_height_px), t_c, idx, ok=ok,
-                                   capture_timestamps_s=[t_c] * len(images))
-                    camera.oracle.attach(idx, dets)
-                    dets = camera.oracle.detect(frame)
-                elif not all(ok):
-                    dets = dets[np.array([ok[c] for c in dets.camera_id], dtype=bool)] \
-                        if len(dets) else dets
-                if dropout:
-                    dets = Detections.empty(t_c, idx)
-                result = backend.update(dets, t_c, frame)
-                last_risk = result.risk
-                last_info = result.info
-                supervisor.update(result.risk, t)
-                frames_processed += 1
-                busy = True
-            if k % n_sup == 0:
-                supervisor.tick(t)
-                busy = True
-            if rogue is not None and rogue.tick(t):
-                busy = True
-            if delayed and gw_bus.pump(t):
-                busy = True
-            if ecu_node is not None and k % n_ecu == ecu_phase:
-                ecu_node.tick(t)
-                busy = True
-            if k % n_dyn == 0:
-                vehicle.publish(t, world.ego.speed_mps, world.ego.accel_mps2,
-                                accel_pedal_pct=scn.accel_pedal_pct)
-                busy = True
-            # frames only appear on a virtual bus when a node above sent one: skip idle polls
-            if busy or (n_poll and k % n_poll == 0):
-                decel = vehicle.poll(t)
-                recorder.drain(t)
-            if k % n_sample == 0:
-                timeline.sample(t, world, last_risk, events, decel, pwm.duty_pct, last_info)
-            # the outcome is known: contact, or (AEB tests) the ego stopped / slowed enough
-            if stop_at is None:
-                if world.collision:
-                    stop_at = t + bench.after_contact_s
-                elif scn.expect_brake and _outcome_decided(scn, world):
-                    stop_at = t + bench.settle_s
-            if stop_at is not None and t >= stop_at - 1e-9:
+        nxt = sched.next_due()
+        while True:
+            if not end.running(k):
+                k -= 1  # the world has already stepped past it, as it always did
                 break
-            world.step(dt, decel)
+            if nxt == k:
+                sched.run_instant(k)
+                nxt = sched.next_due()
+            if end.decided(k * dt):
+                break
+            world.step(dt, read.decel_mps2)
             k += 1
-        t_end = t
-        k_end = int(round(t_end / dt))
-        decided = stop_at is not None or not scn.expect_brake
-        sim_wall_s = time.perf_counter() - wall_start
-        sim_cpu_s = time.process_time() - cpu_start
+        self.clock.now = self.t_end = k * dt
+        self.loop_wall_s = time.perf_counter() - (self.pacer.start if self.pacer is not None
+                                                  else self.loop_wall0)
+        self.loop_cpu_s = time.process_time() - self.loop_cpu0
+        return k
 
-        # -- shut the gateway down, the tail, close the trace ----------------------------------
-        # The outcome is measured at t_end (the world stands still from here). The gateway shuts
-        # down (its final NONE request); every other node keeps its cycle until the recording
-        # stops: one more ECU status cycle (tail_s), and with a delay fault until the frames the
-        # gateway's transmit path still holds are on the bus (and at the ECU), plus tail_s. So no
-        # stream of the trace ends early: the gateway's stop together, the others at the end.
-        supervisor.shutdown("end of run")
-        release_end = gw_bus.release_end_s if delayed else None
-        tail_end = max(t_end, release_end if release_end is not None else t_end) + bench.tail_s
+    # -- phase 2: the gateway shuts down, the others finish their cycle ----------------------
+    def tail(self, k_end: int) -> None:
+        """The outcome is measured at t_end (the world stands still from here). The gateway
+        shuts down (its final NONE request); every other node keeps its cycle until the
+        recording stops: one more ECU status cycle (tail_s), and with a delay fault until the
+        frames the gateway's transmit path still holds are on the bus (and at the ECU), plus
+        tail_s. So no stream of the trace ends early."""
+        sched, t_end, dt = self.sched, self.t_end, self.bench.step_s
+        sched.rebase(k_end, t_end)
+        for node in (self.faults, self.camera, self.perception, self.gateway, self.rogue):
+            if node is not None:
+                sched.stop(node)
+        if self.pacer is not None:
+            self.pacer.may_slip = False  # paced like the loop: no burst of delayed frames
+        self.supervisor.shutdown("end of run")
+        release_end = self.gw_bus.release_end_s if self.delayed else None
+        tail_end = max(t_end, release_end if release_end is not None else t_end) + self.bench.tail_s
         n_tail = max(1, int(round((tail_end - t_end) / dt)))
-        for j in range(1, n_tail + 1):
-            tt = t_end + j * dt
-            kk = k_end + j
-            clock.now = tt
-            if realtime:  # paced like the loop: delayed frames must not come out in a burst
-                ahead = wall_start + tt - time.perf_counter()
-                if ahead > bench.realtime_sleep_min_s:
-                    time.sleep(ahead)
-            if delayed:
-                gw_bus.pump(tt)
-            if ecu_node is not None and kk % n_ecu == ecu_phase:
-                ecu_node.tick(tt)
-            if kk % n_dyn == 0:
-                vehicle.publish(tt, world.ego.speed_mps, world.ego.accel_mps2,
-                                accel_pedal_pct=scn.accel_pedal_pct)
-            decel = vehicle.poll(tt)  # what the ECU reports (plotted; the world stands still)
-            recorder.drain(tt)
-            if kk % n_sample == 0:
-                timeline.sample(tt, world, last_risk, events, decel, pwm.duty_pct, last_info)
-        t_rec = t_end + n_tail * dt  # the recording stops here
-        ecu_tx = None
-        if ecu_proc is not None:
-            # stop the ECU process, then record what it sent up to its last frame, and take its
-            # own count of frames sent from its summary line
-            ecu_tx = _stop_ecu_process(ecu_proc, recorder, t_rec)
-        recorder.drain(t_rec)
-        recorder.close()
+        sched.every(self.bus_read, 1, 0, start=k_end + 1)  # every tick of the tail
+        for kk in range(k_end + 1, k_end + n_tail + 1):
+            sched.run_instant(kk)
+        self.t_rec = t_end + n_tail * dt  # the recording stops here
+        # stop the ECU process, then record what it sent up to its last frame, and take its
+        # own count of frames sent from its summary line
+        self.ecu_tx = self.bus.stop(self.recorder, self.t_rec)
+        self.recorder.drain(self.t_rec)
+        self.recorder.close()
         # the plot ends with what the last frames said (the final NONE, the ECU's answer)
-        timeline.sample_final(t_rec, world, last_risk, events, decel, pwm.duty_pct, last_info)
+        self.timeline.sample_final(*self.sampler.args(self.t_rec))
 
-        sent = {name: dict(tap.sent) for name, tap in taps.items()}
-        if ecu_proc is not None:
+    # -- phase 3: the report ------------------------------------------------------------------
+    def report(self, wall0: float) -> dict:
+        opts, db = self.opts, self.db
+        sent = {name: dict(tap.sent) for name, tap in self.taps.items()}
+        if not self.bus.in_process_ecu:
             status_id = db.get_message_by_name("BRAKE_ECU_STATUS").frame_id
-            sent["ecu (vcas ecu process)"] = {status_id: ecu_tx} if ecu_tx is not None else {}
+            sent["ecu (vcas ecu process)"] = {status_id: self.ecu_tx} \
+                if self.ecu_tx is not None else {}
+        ecu_node = self.ecu_node
         report = build_report(
-            scenario=scn, opts=opts, world=world, events=events, timeline=timeline,
-            recorder=recorder, taps=taps, requester=requester, supervisor=supervisor, pwm=pwm,
+            scenario=opts.scenario, opts=opts, world=self.world, events=self.events,
+            timeline=self.timeline, recorder=self.recorder, taps=self.taps,
+            requester=self.requester, supervisor=self.supervisor, pwm=self.pwm,
             ecu=ecu_node.ecu if ecu_node is not None else None, ecu_node=ecu_node,
-            db=db, t_end_s=t_end, frames_processed=frames_processed,
-            wall_s=time.perf_counter() - wall0, loop_wall_s=sim_wall_s, loop_cpu_s=sim_cpu_s,
-            channel=channel, sent=sent, camera=camera, decided=decided)
+            db=db, t_end_s=self.t_end, frames_processed=self.perception.frames,
+            wall_s=time.perf_counter() - wall0, loop_wall_s=self.loop_wall_s,
+            loop_cpu_s=self.loop_cpu_s, channel=self.bus.channel, sent=sent,
+            camera=self.camera, decided=self.end.stop_at is not None
+            or not opts.scenario.expect_brake)
         # a timed fault the run never reached, or @brake without a brake request
-        report["faults_not_fired"] = opts.faults.not_fired(t_end, gw_bus.armed())
-        report["realtime_slip_s"] = round(slipped_s, 4) if realtime else None
-        report["detector"] = camera.detector_name
-        if opts.plot:
-            write_plot(out / "report.png", timeline, report)
-            report["plot"] = str(out / "report.png")
-        (out / "report.json").write_text(json.dumps(report, indent=2, default=_json_default)
-                                         + "\n")
+        report["faults_not_fired"] = opts.faults.not_fired(self.t_end, self.gw_bus.armed())
+        report["realtime_slip_s"] = round(self.pacer.slipped_s, 4) if self.realtime else None
+        report["detector"] = self.camera.detector_name
         return report
-    finally:
-        if supervisor is not None and not supervisor.is_shut_down:
-            supervisor.shutdown("aborted")
-        if recorder is not None:
-            recorder.close()
-        if ecu_proc is not None:
-            _stop_ecu_process(ecu_proc)
-        for b in reversed(buses):
-            try:
-                b.shutdown()
-            except Exception:  # noqa: BLE001 - closing the rest matters more
-                log.debug("bus shutdown failed", exc_info=True)
+
+    def close(self) -> None:
+        """Fail safe and flush, whatever happened: the gateway's final NONE, the trace closed,
+        the ECU process stopped, every bus shut down. A second Ctrl-C cannot cut this short."""
+        if self.closed:
+            return
+        self.closed = True
+        main = threading.current_thread() is threading.main_thread()
+        old = signal.signal(signal.SIGINT, signal.SIG_IGN) if main else None
+        try:
+            if self.supervisor is not None and not self.supervisor.is_shut_down:
+                try:  # PWM 0 and a final NONE, even after an interrupt inside a tick
+                    self.supervisor.shutdown("aborted")
+                except Exception:  # noqa: BLE001 - the trace and the buses still get closed
+                    log.warning("gateway shutdown failed", exc_info=True)
+            if self.recorder is not None and not self.recorder.closed:
+                try:
+                    self.recorder.drain(self.clock.now)  # what is on the bus goes in the trace
+                except Exception:  # noqa: BLE001 - closing the trace matters more
+                    log.debug("final drain failed", exc_info=True)
+                self.recorder.close()
+            if self.bus is not None:
+                self.bus.close()
+        finally:
+            if main:
+                signal.signal(signal.SIGINT, old)
 
 
 def check_out_dir(path: Path, option: str = "--out") -> None:
@@ -601,11 +477,17 @@ def check_out_dir(path: Path, option: str = "--out") -> None:
 
 
 def make_out_dir(path: Path, option: str = "--out") -> None:
-    """``mkdir -p`` with the user's mistakes as one-line :class:`vcas.errors.UserError`."""
+    """``mkdir -p`` with the user's mistakes as one-line :class:`vcas.errors.UserError`: a file
+    in the way, no permission, a read-only file system (a folder that exists but takes no file
+    is refused here too, before anything runs, not as a traceback from the trace writer)."""
+    import tempfile
+
     check_out_dir(path, option)
     try:
         Path(path).mkdir(parents=True, exist_ok=True)
-    except (FileExistsError, NotADirectoryError) as exc:
+        with tempfile.TemporaryFile(dir=path):
+            pass
+    except OSError as exc:
         raise UserError(f"{option} {path}: {exc.strerror or exc}") from None
 
 
@@ -629,146 +511,3 @@ def _outcome_decided(scn: Scenario, world: World) -> bool:
         world.t_s > scn.target_accel_at_s and tgt.accel_mps2 == 0.0)
     braked = ego.speed_mps < scn.ego_speed_mps - 0.1
     return target_done and braked and ego.speed_mps <= tgt.speed_mps
-
-
-class _Events:
-    """What the recorder saw on the bus, as the run goes."""
-
-    def __init__(self) -> None:
-        self.first_warning: tuple[float, float | None] | None = None  # (t, true TTC)
-        self.first_brake: tuple[float, float | None] | None = None
-        self.brake_frames = 0  # PARTIAL/FULL frames on the bus
-        self.warn_frames = 0
-        self.max_mode = 0
-        self.req_mode = 0
-        self.req_decel = 0.0
-        self.ecu_state = None
-        self.ecu_states: dict[int, int] = {}
-        self.reject_reasons: dict[int, int] = {}
-        self.hb_faults: dict[int, int] = {}
-        self.hb_flags: dict[str, int] = {}
-        self.hb_system: dict[int, int] = {}
-        self.hb_cams_bad = 0
-        self.last_hb = None
-
-    def on_request(self, t, sig, world) -> None:
-        mode = int(sig["REQUEST_MODE"])
-        self.req_mode = mode
-        self.req_decel = float(sig["TARGET_DECEL"])
-        self.max_mode = max(self.max_mode, mode)
-        if mode >= RequestMode.WARN:
-            self.warn_frames += 1
-            if self.first_warning is None:
-                self.first_warning = (t, world.relative().ttc_s)
-        if mode >= RequestMode.PARTIAL:
-            self.brake_frames += 1
-            if self.first_brake is None:
-                self.first_brake = (t, world.relative().ttc_s)
-
-    def on_status(self, t, sig) -> None:
-        st = int(sig["ECU_STATE"])
-        self.ecu_state = st
-        self.ecu_states[st] = self.ecu_states.get(st, 0) + 1
-        rr = int(sig["REJECT_REASON"])
-        self.reject_reasons[rr] = self.reject_reasons.get(rr, 0) + 1
-
-    def on_heartbeat(self, t, sig) -> None:
-        self.last_hb = sig
-        fc = int(sig["FAULT_CODE"])
-        self.hb_faults[fc] = self.hb_faults.get(fc, 0) + 1
-        ss = int(sig["SYSTEM_STATE"])
-        self.hb_system[ss] = self.hb_system.get(ss, 0) + 1
-        for flag in ("PERCEPTION_STALE", "ECU_LOST", "CAN_DEGRADED", "PWM_ACTIVE"):
-            if int(sig[flag]):
-                self.hb_flags[flag] = self.hb_flags.get(flag, 0) + 1
-        if not (int(sig["CAM_LEFT_OK"]) and int(sig["CAM_CENTER_OK"]) and int(sig["CAM_RIGHT_OK"])):
-            self.hb_cams_bad += 1
-
-
-class _Timeline:
-    """Samples for report.png (every sample_period_s)."""
-
-    KEYS = ("t_s", "gap_m", "clearance_m", "ttc_true_s", "ttc_est_s", "confidence", "req_mode",
-            "req_decel_mps2", "actual_decel_mps2", "ego_speed_kmh", "target_speed_kmh",
-            "pwm_duty_pct", "ecu_state")
-
-    def __init__(self) -> None:
-        self.data = {k: [] for k in self.KEYS}
-
-    def sample(self, t, world, risk, events, decel, duty, info) -> None:
-        rel = world.relative()
-        d = self.data
-        d["t_s"].append(t)
-        d["gap_m"].append(rel.gap_m)
-        d["clearance_m"].append(rel.clearance_m)
-        d["ttc_true_s"].append(rel.ttc_s if rel.ttc_s is not None else math.nan)
-        d["ttc_est_s"].append(risk.ttc_s if (risk is not None and risk.ttc_s is not None)
-                              else math.nan)
-        d["confidence"].append(risk.confidence if risk is not None else 0.0)
-        d["req_mode"].append(events.req_mode)
-        d["req_decel_mps2"].append(events.req_decel)
-        d["actual_decel_mps2"].append(decel)
-        d["ego_speed_kmh"].append(world.ego.speed_mps * 3.6)
-        d["target_speed_kmh"].append(world.target.speed_mps * 3.6)
-        d["pwm_duty_pct"].append(duty)
-        d["ecu_state"].append(events.ecu_state if events.ecu_state is not None else -1)
-
-    def sample_final(self, t, world, risk, events, decel, duty, info) -> None:
-        """The last sample, at the end of the recording (replaces one taken at the same time, so
-        the series end with the frames recorded last)."""
-        d = self.data
-        while d["t_s"] and d["t_s"][-1] >= t - 1e-9:
-            for v in d.values():
-                v.pop()
-        self.sample(t, world, risk, events, decel, duty, info)
-
-    def arrays(self) -> dict[str, np.ndarray]:
-        return {k: np.asarray(v, dtype=float) for k, v in self.data.items()}
-
-
-# -- socketcan: the ECU as its own process ---------------------------------------------------
-def _start_ecu_process(channel: str, recorder: Recorder, db, timeout_s: float) -> subprocess.Popen:
-    """``vcas ecu -i socketcan -c CHANNEL`` as a child process; returns once its first status
-    frame is on the bus (frames before the run are recorded too: they were on the bus)."""
-    cmd = [sys.executable, "-m", "vcas", "ecu", "-i", "socketcan", "-c", channel]
-    proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
-    status_id = db.get_message_by_name("BRAKE_ECU_STATUS").frame_id
-    before = recorder.counts.get(status_id, 0)
-    deadline = time.monotonic() + timeout_s
-    while time.monotonic() < deadline:
-        if proc.poll() is not None:
-            err = (proc.stderr.read() or "").strip().splitlines()
-            raise BenchError(f"`{' '.join(cmd[2:])}` exited with {proc.returncode}: "
-                             f"{err[-1] if err else 'no output'}")
-        recorder.drain(0.0)
-        if recorder.counts.get(status_id, 0) > before:
-            return proc
-        time.sleep(0.005)
-    _stop_ecu_process(proc)
-    raise BenchError(f"`{' '.join(cmd[2:])}` sent no BRAKE_ECU_STATUS within {timeout_s:g} s")
-
-
-def _stop_ecu_process(proc: subprocess.Popen, recorder: Recorder | None = None,
-                      now_s: float = 0.0) -> int | None:
-    """SIGTERM (after SIGCONT, for a SIGSTOPped ECU) and wait, recording meanwhile; returns the
-    number of status frames the process says it sent (its summary line), None if it did not."""
-    out = ""
-    try:
-        if proc.poll() is None:
-            os.kill(proc.pid, signal.SIGCONT)  # a stopped process cannot handle SIGTERM
-            proc.terminate()
-        deadline = time.monotonic() + 5.0
-        while proc.poll() is None and time.monotonic() < deadline:
-            if recorder is not None and not recorder.closed:
-                recorder.drain(now_s)
-            time.sleep(0.005)
-        if proc.poll() is None:
-            proc.kill()
-        out, _ = proc.communicate(timeout=5)
-        if recorder is not None and not recorder.closed:
-            time.sleep(0.01)  # its last frames are in the kernel by now
-            recorder.drain(now_s)
-    except (OSError, ValueError, subprocess.TimeoutExpired):
-        pass
-    m = re.search(r"(\d+) status frames sent", out or "")
-    return int(m.group(1)) if m else None

@@ -16,6 +16,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import sys
 from pathlib import Path
 
 from vcas.cli.busargs import add_bus_arguments
@@ -191,7 +192,7 @@ def _list(args) -> int:
 def _run(args) -> int:
     from hil.faults import parse_faults
     from hil.report import outcome_line
-    from hil.runner import RunOptions, parse_bus, run
+    from hil.runner import RunInterrupted, RunOptions, parse_bus, run
     from hil.scenarios import apply_overrides, get_scenario, parse_assignments
 
     scn = apply_overrides(get_scenario(args.scenario), parse_assignments(args.set))
@@ -208,6 +209,10 @@ def _run(args) -> int:
                              trace_name=args.trace, app_config=app, bench=bench))
     except ValueError as exc:  # a config value the stages refuse
         raise ConfigError(str(exc)) from None
+    except RunInterrupted as exc:  # Ctrl-C: the trace is closed and readable up to here
+        print(f"vcas hil run: interrupted at t={exc.t_s:.3f} s (simulated); no report; trace "
+              f"up to the interrupt: {exc.trace}", file=sys.stderr, flush=True)
+        return 130
     if args.json:
         print(json.dumps(rep, indent=2))
     else:

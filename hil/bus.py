@@ -6,8 +6,9 @@ that every node gets its own bus object from, and that knows what differs betwee
 ============  =================================  ========================================
               ``virtual`` (default)               ``socketcan:CHANNEL`` (vcan0, can0)
 ============  =================================  ========================================
-bus objects   python-can ``virtual``, channel     python-can ``socketcan``, kernel filters
-              ``vcas-hil-<uuid>``, timestamps     (each node receives only what it reads)
+bus objects   :class:`SimBus` (in process, as      python-can ``socketcan``, kernel filters
+              python-can ``virtual``), channel    (each node receives only what it reads)
+              ``vcas-hil-<uuid>``, timestamps
               preserved (simulated time)
 brake ECU     in process: ``EcuNode(BrakeEcu)``   a ``vcas ecu`` process on the wall clock
               ticked by the scheduler
@@ -30,13 +31,14 @@ import subprocess
 import sys
 import time
 import uuid
+from collections import deque
 from dataclasses import dataclass
 
 import can
 
 from vcas.errors import UserError
 
-__all__ = ["BenchBus", "BenchError", "BusSpec", "open_bench_bus", "parse_bus"]
+__all__ = ["BenchBus", "BenchError", "BusSpec", "SimBus", "open_bench_bus", "parse_bus"]
 
 log = logging.getLogger(__name__)
 
@@ -126,18 +128,66 @@ class BenchBus:
         self.buses.clear()
 
 
+_MSG_SLOTS = tuple(s for s in can.Message.__slots__ if s != "__weakref__")
+
+
+def _clone(msg: can.Message, channel: str) -> can.Message:
+    """A receiver's copy of a frame, as python-can's virtual bus makes it (timestamp kept,
+    ``channel`` the bus's, ``is_rx``), without ``deepcopy`` and its validation."""
+    m = can.Message.__new__(can.Message)
+    for name in _MSG_SLOTS:
+        setattr(m, name, getattr(msg, name))
+    m.data = bytearray(msg.data)
+    m.channel = channel
+    m.is_rx = True
+    return m
+
+
+class SimBus(can.BusABC):
+    """One node's end of an in-process CAN channel: a ``can.BusABC`` whose ``send`` puts a copy
+    of the frame into every other end's queue, in send order (python-can's ``virtual``
+    interface with ``preserve_timestamps=True``, minus its locks, thread-safe queues and
+    ``deepcopy``: the bench is one thread). No filters: every end receives every frame."""
+
+    def __init__(self, members: list, channel: str) -> None:
+        self._members = members
+        self._queue: deque = deque()
+        self._name = channel
+        self.channel_info = f"sim:{channel}"
+        members.append(self)
+        super().__init__(channel=channel)
+
+    def send(self, msg: can.Message, timeout: float | None = None) -> None:
+        if self._is_shutdown:
+            raise can.CanOperationError("Cannot operate on a closed bus")
+        for end in self._members:
+            if end is not self:
+                end._queue.append(_clone(msg, self._name))
+
+    def recv(self, timeout: float | None = None) -> can.Message | None:
+        q = self._queue
+        return q.popleft() if q else None  # simulated time: nothing arrives while waiting
+
+    def _recv_internal(self, timeout):
+        return self.recv(), False
+
+    def shutdown(self) -> None:
+        if self in self._members:
+            self._members.remove(self)
+        super().shutdown()
+
+
 class VirtualBench(BenchBus):
-    """python-can's virtual interface, one channel per run, every node in this process."""
+    """An in-process channel (:class:`SimBus`), one per run, every node in this process."""
 
     def __init__(self, spec: BusSpec, db) -> None:
         super().__init__(spec, db)
         self.channel = spec.channel or f"vcas-hil-{uuid.uuid4().hex[:12]}"
+        self._members: list = []
 
     def open(self, reads=None) -> can.BusABC:
-        # no filters: python-can filters a virtual bus in software, and recv(0) on an empty
-        # queue is cheap; timestamps as the sender stamped them (simulated time)
-        return self.adopt(can.Bus(interface="virtual", channel=self.channel,
-                                  preserve_timestamps=True))
+        # every end receives every frame, stamped by its sender (simulated time)
+        return self.adopt(SimBus(self._members, self.channel))
 
 
 class SocketcanBench(BenchBus):

@@ -231,17 +231,25 @@ class VehicleNode:
         self.ecu_state: str | None = None
         self._last_ok_s: float | None = None
         self._decoded: dict = {}
+        self._frames: dict = {}
 
     def publish(self, now_s: float, speed_mps: float, accel_mps2: float, *,
                 brake_pedal_pct: float = 0.0, accel_pedal_pct: float = 0.0) -> can.Message:
-        payload = self._dyn.encode({
-            "CRC": 0, "COUNTER": 0,
-            "EGO_SPEED": max(0.0, speed_mps * 3.6),
-            "EGO_ACCEL": max(-20.0, min(20.0, accel_mps2)),
-            "BRAKE_PEDAL": brake_pedal_pct,
-            "ACCEL_PEDAL": accel_pedal_pct,
-        }, strict=False)
-        data = protect(self._dyn, payload, self._counter)
+        values = (max(0.0, speed_mps * 3.6), max(-20.0, min(20.0, accel_mps2)),
+                  brake_pedal_pct, accel_pedal_pct)
+        # at a steady speed the same signals repeat every cycle: encode and protect them once
+        # per counter value (bounded), the frames are the same bytes
+        key = (values, self._counter)
+        data = self._frames.get(key)
+        if data is None:
+            payload = self._dyn.encode({
+                "CRC": 0, "COUNTER": 0, "EGO_SPEED": values[0], "EGO_ACCEL": values[1],
+                "BRAKE_PEDAL": brake_pedal_pct, "ACCEL_PEDAL": accel_pedal_pct,
+            }, strict=False)
+            data = protect(self._dyn, payload, self._counter)
+            if len(self._frames) > 4096:
+                self._frames.clear()
+            self._frames[key] = data
         self._counter = (self._counter + 1) % 16
         msg = can.Message(arbitration_id=self._dyn.frame_id, data=data, is_extended_id=False,
                           timestamp=now_s)

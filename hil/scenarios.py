@@ -42,8 +42,12 @@ __all__ = [
     "Scenario",
     "ScenarioError",
     "apply_overrides",
+    "count_distinct",
+    "distinct_groups",
     "euro_ncap_matrix",
     "get_scenario",
+    "lateral_offset_m",
+    "motion_signature",
     "parse_assignments",
     "settable_keys",
 ]
@@ -143,9 +147,7 @@ class Scenario:
     @property
     def target_start_y_m(self) -> float:
         """Lateral position of the target's centre at t = 0 (vehicle frame, +left)."""
-        ov = self.overlap_pct
-        shift = (1.0 - abs(ov) / 100.0) * EGO_WIDTH_M
-        return self.lane_offset_m - math.copysign(shift, ov)
+        return self.lane_offset_m + lateral_offset_m(self.overlap_pct)
 
     @property
     def scored(self) -> bool:
@@ -154,6 +156,69 @@ class Scenario:
     def parameters(self) -> dict[str, typing.Any]:
         """The settable parameters and their values (``--set`` keys)."""
         return {k: getattr(self, k) for k in settable_keys()}
+
+
+def lateral_offset_m(overlap_pct: float, width_m: float = EGO_WIDTH_M) -> float:
+    """Where an ``overlap_pct`` puts the target's centre relative to the ego's (+left):
+    ``(1 - |overlap|/100) * width`` to the right for a positive overlap, to the left for a
+    negative one; 100 % is centred. The two footprints then share ``|overlap| %`` of the ego's
+    width: at +-50 % the target's inner edge is on the ego's centre line."""
+    return -math.copysign((1.0 - abs(overlap_pct) / 100.0) * width_m, overlap_pct)
+
+
+def _target_final_kmh(s: "Scenario") -> float:
+    """The target's speed once its scripted acceleration is over (km/h; inf: no limit)."""
+    a = s.target_accel_mps2
+    if a == 0:
+        return s.target_speed_kmh
+    if a < 0:
+        return max(s.target_final_speed_kmh, 0.0)
+    return s.target_final_speed_kmh if s.target_final_speed_kmh >= 0 else math.inf
+
+
+def motion_signature(s: "Scenario", arm_speed_min_kmh: float | None = None) -> tuple:
+    """What the closed loop can tell apart between two runs; equal signatures are the same test.
+
+    The camera sees only the target relative to the ego, so the absolute speeds cancel out
+    (a Galilean shift), except where the ECU sees them: it honours a new brake request only
+    above ``arm_speed_min_kmh`` (``firmware_sim.limits.EcuLimits``, 5 km/h), so a run whose
+    ego has to brake down into that band (the target ends below it: CCRs, CCRb) is not the run
+    whose ego ends at a target's 20 km/h (CCRm), although the relative motion is the same.
+    Measured: with ``[policy] min_hold_s = 0.5`` CCRs 50 km/h ends in a collision at 1.7 km/h
+    (brake released, refused again below 5 km/h) while CCRm 70 km/h, the same relative motion,
+    is avoided 3.3 m short. The signature: relative speed, start gap, the target's speed profile
+    (acceleration, when, by how much), its lateral geometry (overlap, lane offset, lane change),
+    the driver's pedal, the run's kind and (false-activation cases, where it is a hard stop)
+    its length, and on which side of the ECU's arming speed the ego starts and the target ends.
+    """
+    if arm_speed_min_kmh is None:
+        from firmware_sim.limits import EcuLimits
+
+        arm_speed_min_kmh = EcuLimits().arm_speed_min_kmh
+    final = _target_final_kmh(s)
+    r6 = lambda x: round(x, 6)  # noqa: E731 - the same number typed two ways
+    lane = (r6(s.lane_change_at_s), r6(s.lane_change_m), r6(s.lane_change_duration_s)) \
+        if s.lane_change_at_s >= 0 else None
+    return (r6(s.ego_speed_kmh - s.target_speed_kmh), r6(s.start_gap_m),
+            r6(s.target_accel_mps2), r6(s.target_accel_at_s) if s.target_accel_mps2 else 0.0,
+            r6(final - s.target_speed_kmh) if math.isfinite(final) else math.inf,
+            r6(s.target_start_y_m), lane, r6(s.accel_pedal_pct),
+            None if s.expect_brake else r6(s.duration_s),
+            s.expect_brake, s.ego_speed_kmh > arm_speed_min_kmh, final > arm_speed_min_kmh)
+
+
+def distinct_groups(scenarios: typing.Iterable["Scenario"]) -> list[list["Scenario"]]:
+    """The runs grouped by :func:`motion_signature`, in first-seen order: one group per
+    distinct test, a group of more than one lists runs that repeat each other."""
+    groups: dict[tuple, list[Scenario]] = {}
+    for s in scenarios:
+        groups.setdefault(motion_signature(s), []).append(s)
+    return list(groups.values())
+
+
+def count_distinct(scenarios: typing.Iterable["Scenario"]) -> int:
+    """How many distinct tests a suite holds (runs with equal :func:`motion_signature` once)."""
+    return len(distinct_groups(scenarios))
 
 
 def settable_keys() -> tuple[str, ...]:

@@ -38,6 +38,7 @@ __all__ = [
     "Body",
     "EgoState",
     "Relative",
+    "TargetScript",
     "TargetState",
     "VehicleNode",
     "World",
@@ -98,42 +99,60 @@ def _smooth_step(u: float) -> float:
     return 0.5 * (1.0 - math.cos(math.pi * u))
 
 
+class TargetScript:
+    """The scripted target of one scenario, its constants worked out once (the world asks for
+    it every step): ``at(t_s)`` is :func:`target_state`."""
+
+    __slots__ = ("v0", "a", "x0", "t_a", "v_final", "ramp", "y0", "lc_at", "lc_m", "lc_dur")
+
+    def __init__(self, scn: Scenario) -> None:
+        self.v0 = scn.target_speed_mps
+        self.a = a = scn.target_accel_mps2
+        self.x0 = scn.start_gap_m
+        self.t_a = scn.target_accel_at_s
+        self.v_final = self.ramp = 0.0
+        if a != 0.0:
+            if a < 0:
+                v_final = max(scn.target_final_speed_kmh / 3.6, 0.0)
+            else:
+                v_final = scn.target_final_speed_kmh / 3.6 if scn.target_final_speed_kmh >= 0 \
+                    else math.inf
+            ramp = (v_final - self.v0) / a if math.isfinite(v_final) else math.inf
+            self.v_final, self.ramp = v_final, max(ramp, 0.0)
+        self.y0 = scn.target_start_y_m
+        self.lc_at, self.lc_m = scn.lane_change_at_s, scn.lane_change_m
+        self.lc_dur = scn.lane_change_duration_s
+
+    def at(self, t_s: float) -> TargetState:
+        v0, a, x0, t_a = self.v0, self.a, self.x0, self.t_a
+        if a == 0.0 or t_s <= t_a:
+            v, x, acc = v0, x0 + v0 * t_s, 0.0
+            lamps = False
+            if a != 0.0 and t_s == t_a:
+                acc = a
+        else:
+            v_final, ramp = self.v_final, self.ramp
+            tau = t_s - t_a
+            x_a = x0 + v0 * t_a
+            if tau < ramp:
+                v = v0 + a * tau
+                x = x_a + v0 * tau + 0.5 * a * tau * tau
+                acc = a
+            else:
+                v = v_final
+                x = x_a + v0 * ramp + 0.5 * a * ramp * ramp + v_final * (tau - ramp)
+                acc = 0.0
+            # a braked car keeps its brake lamps lit at standstill (the driver holds the brake)
+            lamps = a < -BRAKE_LAMP_DECEL_MPS2 and (tau < ramp or v_final <= 0.0)
+        y = self.y0
+        if self.lc_at >= 0:
+            y += self.lc_m * _smooth_step((t_s - self.lc_at) / self.lc_dur)
+        return TargetState(t_s, x, y, v, acc, lamps)
+
+
 def target_state(scn: Scenario, t_s: float) -> TargetState:
     """The scripted target at time ``t_s`` (pure, exact)."""
-    v0 = scn.target_speed_mps
-    a = scn.target_accel_mps2
-    x0 = scn.start_gap_m
-    t_a = scn.target_accel_at_s
-    if a == 0.0 or t_s <= t_a:
-        v, x, acc = v0, x0 + v0 * t_s, 0.0
-        lamps = False
-        if a != 0.0 and t_s == t_a:
-            acc = a
-    else:
-        if a < 0:
-            v_final = max(scn.target_final_speed_kmh / 3.6, 0.0)
-        else:
-            v_final = scn.target_final_speed_kmh / 3.6 if scn.target_final_speed_kmh >= 0 \
-                else math.inf
-        ramp = (v_final - v0) / a if math.isfinite(v_final) else math.inf
-        ramp = max(ramp, 0.0)
-        tau = t_s - t_a
-        x_a = x0 + v0 * t_a
-        if tau < ramp:
-            v = v0 + a * tau
-            x = x_a + v0 * tau + 0.5 * a * tau * tau
-            acc = a
-        else:
-            v = v_final
-            x = x_a + v0 * ramp + 0.5 * a * ramp * ramp + v_final * (tau - ramp)
-            acc = 0.0
-        # a braked car keeps its brake lamps lit at standstill (the driver holds the brake)
-        lamps = a < -BRAKE_LAMP_DECEL_MPS2 and (tau < ramp or v_final <= 0.0)
-    y = scn.target_start_y_m
-    if scn.lane_change_at_s >= 0:
-        y += scn.lane_change_m * _smooth_step((t_s - scn.lane_change_at_s)
-                                              / scn.lane_change_duration_s)
-    return TargetState(t_s, x, y, v, acc, lamps)
+    return TargetScript(scn).at(t_s)
 
 
 def relative(ego: EgoState, tgt: TargetState, ego_body: Body = EGO_BODY,
@@ -159,7 +178,8 @@ class World:
         self.target_body = target_body
         self.t_s = 0.0
         self.ego = EgoState(0.0, scenario.ego_speed_mps)
-        self.target = target_state(scenario, 0.0)
+        self._script = TargetScript(scenario)
+        self.target = self._script.at(0.0)
         self.collision = False
         self.collision_t_s: float | None = None
         self.impact_speed_mps: float | None = None  # relative, at first contact
@@ -193,7 +213,7 @@ class World:
             ego.accel_mps2 = 0.0
         self._step_index += 1
         self.t_s = self._step_index * dt_s
-        tgt = self.target = target_state(self.scenario, self.t_s)
+        tgt = self.target = self._script.at(self.t_s)
         # footprint clearance inline (this runs every millisecond)
         eb, tb = self.ego_body, self.target_body
         dx = max(0.0, tgt.x_m - ego.x_m, (ego.x_m - eb.length_m) - (tgt.x_m + tb.length_m))

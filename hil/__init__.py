@@ -7,7 +7,11 @@
     hil.oracle     the detector used on rendered frames (projected ground truth)
     hil.faults     --fault parsing, the TapBus proxy in front of the gateway, the second sender
     hil.trace      the recorder: trace file with simulated time, counts, E2E check
-    hil.runner     one closed-loop run (virtual bus or socketcan with `vcas ecu` as a process)
+    hil.clock      the one clock: a scheduler that steps nodes from due event to due event
+    hil.nodes      the bench's nodes and RATES, the one table of their periods and order
+    hil.bus        the one place the bus is chosen (in-process virtual, or socketcan + `vcas ecu`)
+    hil.timeline   what a run saw: bus events and the report.png series
+    hil.runner     one closed-loop run: builds the nodes and runs them on the clock
     hil.report     report.json / report.png, Euro NCAP points
     hil.sweep      `vcas hil sweep euro-ncap`
 

@@ -24,7 +24,7 @@ import heapq
 import itertools
 import math
 import time
-from typing import Callable, Protocol
+from typing import Protocol
 
 __all__ = ["EPS_S", "Node", "Pacer", "Scheduler", "SimClock"]
 
@@ -96,7 +96,6 @@ class Scheduler:
         self._stopped: set[str] = set()
         self._fired: dict[str, int] = {}  # node name -> last tick it fired
         self._activity: list = []
-        self.fired_count: dict[str, int] = {}
 
     # -- time ------------------------------------------------------------------------------
     def time_of(self, tick: int) -> float:
@@ -165,7 +164,7 @@ class Scheduler:
             self.pacer.wait(t)
         heap, stopped, fired = self._heap, self._stopped, self._fired
         busy = False
-        while heap and heap[0][0] == tick:
+        while heap and heap[0][0] <= tick:  # (nothing is ever queued in the past)
             _, _, _, node, periodic = heapq.heappop(heap)
             name = node.name
             if name in stopped:
@@ -175,7 +174,6 @@ class Scheduler:
             if fired.get(name) == tick:
                 continue
             fired[name] = tick
-            self.fired_count[name] = self.fired_count.get(name, 0) + 1
             if node.fire(tick, t):
                 busy = True
                 for n in self._activity:
@@ -183,13 +181,3 @@ class Scheduler:
                         self._push(tick, n, False)
         return busy
 
-
-def run_nodes(sched: Scheduler, until_tick: int, step: Callable[[int], None] | None = None) -> None:
-    """Every instant up to ``until_tick`` (inclusive), calling ``step(k)`` after each due one."""
-    while True:
-        k = sched.next_due()
-        if k is None or k > until_tick:
-            return
-        sched.run_instant(k)
-        if step is not None:
-            step(k)

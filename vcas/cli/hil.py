@@ -210,8 +210,9 @@ def _run(args) -> int:
     except ValueError as exc:  # a config value the stages refuse
         raise ConfigError(str(exc)) from None
     except RunInterrupted as exc:  # Ctrl-C: the trace is closed and readable up to here
-        print(f"vcas hil run: interrupted at t={exc.t_s:.3f} s (simulated); no report; trace "
-              f"up to the interrupt: {exc.trace}", file=sys.stderr, flush=True)
+        where = f"trace up to the interrupt: {exc.trace}" if exc.trace else "no trace yet"
+        print(f"vcas hil run: interrupted at t={exc.t_s:.3f} s (simulated); no report; {where}",
+              file=sys.stderr, flush=True)
         return 130
     if args.json:
         print(json.dumps(rep, indent=2))

@@ -1,62 +1,165 @@
-"""``vcas hil sweep euro-ncap``: every Euro NCAP CCR test point and every false-activation case.
+"""``vcas hil sweep SUITE``: a whole suite of closed-loop runs, on a process pool or on Ray.
 
-Where this sits: on top of :func:`hil.runner.run`. The suite (:func:`hil.scenarios.euro_ncap_matrix`)
-is CCRs 10..50 km/h x 5 overlaps, CCRm 30..80 km/h x 5 overlaps, CCRb {12, 40 m} x {2, 6 m/s^2}
-x 5 overlaps and the six false-activation cases: 126 closed-loop runs. They run in ``jobs``
-worker processes (fork), each run in its own directory ``OUT/runs/<id>/`` (trace + report.json,
-report.png with ``plots=True``); a progress bar goes to stderr. The result is
-``OUT/summary.json`` (one row per run plus totals) and ``OUT/summary.png`` (heat maps of the
-relative impact speed per test, and the false-activation table). ``only`` selects the runs whose
-id starts with one of the prefixes; a prefix that selects nothing, or an ``out_dir`` that cannot
-be a directory, is a one-line :class:`vcas.errors.UserError` before anything runs or is written.
+Where this sits: on top of :func:`hil.runner.run`; the engines are :mod:`hil.sweep_engines`, the
+plots :mod:`hil.sweep_plots`.
+
+Suites (:data:`SUITES`):
+
+* ``euro-ncap``: every Euro NCAP CCR test point at every overlap and every false-activation case
+  (:func:`hil.scenarios.euro_ncap_matrix`), 126 runs; run id = scenario name.
+* ``robustness``: the Euro NCAP tests at 100 % overlap (CCRs 10..50, CCRm 30..80, CCRb
+  {12, 40 m} x {2, 6 m/s^2}) and the six false-activation cases, 30 scenarios, x sensor noise
+  x seeds (:data:`ROBUSTNESS`): box jitter ``sensor.noise_rel_pct`` 0/5/10 % of the box size
+  (1 sigma per edge), dropouts ``sensor.dropout_pct`` 0/10/20 %, extra latency 0/50/100/150 ms
+  on top of the bench's ``sensor.latency_s`` (50 ms by default), sensor seeds 1 and 2: 36 noise
+  cells, 2,160 runs. Run id ``SCENARIO.jJ-dD-lL-sS``, e.g. ``ccrs-40kmh-100pct.j5-d10-l100-s1``.
+* ``robustness-mini``: the same machinery on 3 scenarios x 2 x 2 x 2 noise levels x 1 seed
+  (24 runs), for tests and a quick look.
+
+``only`` keeps the runs whose id, or whose noise tag (``j5-d10-``), starts with one of the
+prefixes; a prefix that selects nothing, or an ``out_dir`` that cannot be a directory, is a
+one-line :class:`vcas.errors.UserError` before anything runs or is written.
+
+Output, under ``out_dir``:
+
+* ``runs/<id>/``: each run's trace and report.json (report.png with ``plots=True``);
+* ``results.jsonl``: one row per finished run, appended and flushed as it finishes (in the order
+  runs finish), so an interrupted or killed sweep loses at most the runs in flight;
+* ``results.parquet``: the same table at the end, when pyarrow is installed (optional);
+* ``summary.json``: the rows in suite order plus totals (robustness: also per noise cell), and
+  ``interrupted``, ``planned_runs``, ``resumed_runs``;
+* ``summary.png``: euro-ncap heat maps of the impact speed; robustness suites the heat map of
+  avoided tests and false activations per noise cell.
+
+Resume (``resume=True``, ``--resume``): rows already in ``results.jsonl`` whose ``key`` matches a
+planned run are kept and that run is skipped. The key is a hash of everything that decides a
+run's result: the scenario's parameters, scorer, sensor, the config and bench data, and the
+source code of the bench and of the code under test (``hil``, ``vcas``, ``actuation``,
+``firmware_sim``, ``dbc``), so a row made with other settings or other code is never reused.
+``error`` rows are run again. Without ``resume`` the table starts empty.
+
+Results do not depend on the engine or the number of workers: a run is a pure function of its
+job (every random draw is seeded from the bench config); only ``wall_time_s`` and the paths
+differ (:data:`VOLATILE_KEYS`).
 """
 from __future__ import annotations
 
+import hashlib
 import json
-import math
-import multiprocessing
 import os
+import signal
 import sys
+import threading
 import time
-from concurrent.futures import ProcessPoolExecutor, as_completed
+from dataclasses import dataclass, field
 from pathlib import Path
 
-from hil.scenarios import OVERLAPS_PCT, Scenario, euro_ncap_matrix
+from hil.scenarios import Scenario, euro_ncap_matrix
+from hil.sweep_engines import ENGINES, execute
+from hil.sweep_plots import write_robustness_plot, write_summary_plot
+from vcas.errors import UserError
 
-__all__ = ["SUITES", "run_sweep", "summarize", "write_summary_plot"]
+__all__ = ["ENGINES", "ROBUSTNESS", "SUITES", "VOLATILE_KEYS", "RunSpec", "SweepInterrupted",
+           "error_row", "plan", "read_results", "run_sweep", "summarize", "summarize_noise",
+           "write_robustness_plot", "write_summary_plot"]
 
-SUITES = ("euro-ncap",)
+SUITES = ("euro-ncap", "robustness", "robustness-mini")
+
+#: per robustness suite: scenario filter, jitter %, dropout %, extra latency ms, seeds
+ROBUSTNESS = {
+    "robustness": dict(jitter_pct=(0, 5, 10), dropout_pct=(0, 10, 20),
+                       latency_ms=(0, 50, 100, 150), seeds=(1, 2)),
+    "robustness-mini": dict(jitter_pct=(0, 10), dropout_pct=(0, 20), latency_ms=(0, 150),
+                            seeds=(1,), scenarios=("ccrs-20kmh-100pct", "ccrm-50kmh-100pct",
+                                                   "fa-following-2s")),
+}
+
+#: row fields that differ between two sweeps of the same runs (time, where the files are)
+VOLATILE_KEYS = ("wall_time_s", "trace", "plot")
 
 _ROW_KEYS = ("scenario", "family", "outcome", "decided", "collision", "impact_speed_kmh", "min_gap_m",
              "first_warning_ttc_s", "first_brake_ttc_s", "false_activation", "euro_ncap_points",
              "ecu_final_state", "e2e_errors", "sim_time_s", "wall_time_s", "trace", "plot")
+_NOISE_KEYS = ("jitter_pct", "dropout_pct", "latency_ms", "seed")
 
 
-def suite(name: str) -> list[Scenario]:
-    if name != "euro-ncap":
-        from vcas.errors import UserError
+class SweepInterrupted(Exception):
+    """Ctrl-C: the summary of what finished is written; ``summary`` is it."""
 
+    def __init__(self, summary: dict) -> None:
+        self.summary = summary
+        super().__init__(f"interrupted after {summary['finished_runs']} of "
+                         f"{summary['planned_runs']} runs")
+
+
+@dataclass(frozen=True)
+class RunSpec:
+    """One planned run: its id, scenario, bench overrides and the columns that describe them."""
+
+    run_id: str
+    scenario: Scenario
+    bench: dict = field(default_factory=dict)  # merged over the user's --bench data
+    tags: dict = field(default_factory=dict)  # extra row columns (the noise cell, the seed)
+
+
+# -- suites --------------------------------------------------------------------------------------
+def _merge(base: dict, extra: dict) -> dict:
+    out = dict(base)
+    for k, v in extra.items():
+        out[k] = _merge(out[k], v) if isinstance(v, dict) and isinstance(out.get(k), dict) else v
+    return out
+
+
+def plan(name: str, bench_data: dict | None = None) -> list[RunSpec]:
+    """The runs of a suite, in suite order."""
+    if name == "euro-ncap":
+        return [RunSpec(s.name, s) for s in euro_ncap_matrix()]
+    if name not in ROBUSTNESS:
         raise UserError(f"unknown suite '{name}'; known: {', '.join(SUITES)}")
-    return euro_ncap_matrix()
+    grid = ROBUSTNESS[name]
+    base = [s for s in euro_ncap_matrix() if not s.scored or s.overlap_pct == 100.0]
+    if "scenarios" in grid:
+        base = [s for s in base if s.name in grid["scenarios"]]
+    from hil.sensors import SensorConfig
+
+    lat0_s = float(((bench_data or {}).get("sensor") or {}).get("latency_s",
+                                                                 SensorConfig.latency_s))
+    specs = []
+    for j in grid["jitter_pct"]:
+        for d in grid["dropout_pct"]:
+            for lat in grid["latency_ms"]:
+                for seed in grid["seeds"]:
+                    tag = f"j{j}-d{d}-l{lat}-s{seed}"
+                    sensor = {"noise_rel_pct": float(j), "dropout_pct": float(d),
+                              "latency_s": round(lat0_s + lat / 1000.0, 6), "seed": seed}
+                    tags = {"jitter_pct": j, "dropout_pct": d, "latency_ms": lat, "seed": seed}
+                    specs.extend(RunSpec(f"{s.name}.{tag}", s, {"sensor": sensor}, tags)
+                                 for s in base)
+    return specs
 
 
-def select_only(name: str, scenarios: list[Scenario], only: list[str]) -> None:
-    """Refuse (one line, :class:`vcas.errors.UserError`) a ``--only`` prefix no run id starts
-    with, naming the known prefixes."""
-    from vcas.errors import UserError
+def select_only(name: str, specs: list[RunSpec], only: list[str]) -> list[RunSpec]:
+    """The runs whose id (or noise tag) starts with one of ``only``; a prefix that selects
+    nothing is a one-line :class:`vcas.errors.UserError` naming the known prefixes."""
+    def hit(spec: RunSpec, prefix: str) -> bool:
+        tag = spec.run_id.partition(".")[2]
+        return bool(prefix) and (spec.run_id.startswith(prefix) or tag.startswith(prefix))
 
-    ids = [s.name for s in scenarios]
     for prefix in only:
-        if not prefix or not any(i.startswith(prefix) for i in ids):
-            known = list(dict.fromkeys(i.split("-")[0] + "-" for i in ids
-                                       if not i.startswith("fa-")))
-            fa = [i for i in ids if i.startswith("fa-")]
+        if not any(hit(s, prefix) for s in specs):
+            names = list(dict.fromkeys(s.scenario.name for s in specs))
+            known = list(dict.fromkeys(n.split("-")[0] + "-" for n in names
+                                       if not n.startswith("fa-")))
+            fa = [n for n in names if n.startswith("fa-")]
+            noise = " and noise tags such as j5-d10-l100-s1" if specs[0].tags else ""
             raise UserError(
                 f"--only {prefix!r}: no run of {name} starts with it; known prefixes: "
                 f"{', '.join(known)} (e.g. ccrs-40kmh-, ccrm-55kmh-m50pct, ccrb-12m-6mps2-), "
-                f"and the false-activation cases {', '.join(fa)}")
+                f"the false-activation cases {', '.join(fa)}{noise}")
+    return [s for s in specs if any(hit(s, p) for p in only)]
 
 
+# -- one run -------------------------------------------------------------------------------------
 def _row(rep: dict) -> dict:
     row = {k: rep.get(k) for k in _ROW_KEYS}
     p = rep["params"]
@@ -66,58 +169,97 @@ def _row(rep: dict) -> dict:
     return row
 
 
+def error_row(job: tuple, error: str) -> dict:
+    """The row of a run that raised or whose worker died."""
+    scn, key, run_id, tags = job[0], job[7], job[8], job[9]
+    return {"run": run_id, "key": key, "scenario": scn.name, "family": scn.family,
+            "outcome": "error", "error": error, "collision": None,
+            "euro_ncap_points": 0.0 if scn.scored else None, "false_activation": None,
+            "ego_speed_kmh": scn.ego_speed_kmh, "target_speed_kmh": scn.target_speed_kmh,
+            "overlap_pct": scn.overlap_pct, "gap_m": scn.gap_m,
+            "target_accel_mps2": scn.target_accel_mps2, **tags}
+
+
 # the worker: everything it needs travels as plain data
 def _work(job: tuple) -> dict:
-    scn, out_dir, scorer, sensor, config_data, bench_data, plots = job
+    scn, out_dir, scorer, sensor, config_data, bench_data, plots, key, run_id, tags = job
     from hil.runner import BenchConfig, RunOptions, run
     from vcas.config import AppConfig, build
 
-    app = AppConfig(config_data, source="sweep config")
-    bench = build(BenchConfig, bench_data, where="", source="--bench")
     try:
+        app = AppConfig(config_data, source="sweep config")
+        bench = build(BenchConfig, bench_data, where="", source="--bench")
         rep = run(RunOptions(scn, Path(out_dir), scorer=scorer, sensor=sensor, plot=plots,
                              app_config=app, bench=bench))
     except Exception as exc:  # noqa: BLE001 - one broken run must not lose the others
-        return {"scenario": scn.name, "family": scn.family, "outcome": "error",
-                "error": f"{type(exc).__name__}: {exc}", "collision": None,
-                "euro_ncap_points": 0.0 if scn.scored else None,
-                "false_activation": None, "ego_speed_kmh": scn.ego_speed_kmh,
-                "target_speed_kmh": scn.target_speed_kmh, "overlap_pct": scn.overlap_pct,
-                "gap_m": scn.gap_m, "target_accel_mps2": scn.target_accel_mps2}
-    return _row(rep)
+        return error_row(job, f"{type(exc).__name__}: {exc}")
+    return {"run": run_id, "key": key, **_row(rep), **tags}
 
 
-class _Progress:
-    """A one-line progress bar on stderr (a line per run when stderr is not a terminal)."""
-
-    def __init__(self, total: int, stream=None, width: int = 30) -> None:
-        stream = stream if stream is not None else sys.stderr
-        self.total, self.done, self.stream, self.width = total, 0, stream, width
-        self.tty = hasattr(stream, "isatty") and stream.isatty()
-        self.t0 = time.perf_counter()
-        self.collisions = self.false_activations = 0
-
-    def update(self, row: dict) -> None:
-        self.done += 1
-        if row.get("collision") and row.get("family") != "false-activation":
-            self.collisions += 1
-        if row.get("false_activation"):
-            self.false_activations += 1
-        frac = self.done / self.total
-        bar = "#" * int(frac * self.width) + "-" * (self.width - int(frac * self.width))
-        el = time.perf_counter() - self.t0
-        text = (f"[{bar}] {self.done}/{self.total} {el:5.1f}s  collisions {self.collisions} "
-                f"false activations {self.false_activations}  {row.get('scenario')}: "
-                f"{row.get('outcome')}")
-        if self.tty:
-            self.stream.write("\r" + text[:150].ljust(150))
-            if self.done == self.total:
-                self.stream.write("\n")
-        else:
-            self.stream.write(text + "\n")
-        self.stream.flush()
+_CODE_DIRS = ("hil", "vcas", "actuation", "firmware_sim", "dbc")
 
 
+def code_fingerprint() -> str:
+    """A hash of the source that decides a run's result (see the module docstring)."""
+    root = Path(__file__).resolve().parent.parent
+    h = hashlib.sha256()
+    for d in _CODE_DIRS:
+        for p in sorted((root / d).rglob("*")):
+            if p.suffix in (".py", ".dbc") and p.is_file():
+                h.update(str(p.relative_to(root)).encode() + b"\0" + p.read_bytes() + b"\0")
+    return h.hexdigest()[:16]
+
+
+def _run_key(spec_data: dict) -> str:
+    return hashlib.sha256(json.dumps(spec_data, sort_keys=True, default=str).encode()
+                          ).hexdigest()[:20]
+
+
+# -- the results table ---------------------------------------------------------------------------
+def read_results(path: Path) -> list[dict]:
+    """The rows of a results.jsonl; a line cut by a kill (the last one) is skipped."""
+    rows = []
+    try:
+        text = Path(path).read_text()
+    except FileNotFoundError:
+        return rows
+    for line in text.splitlines():
+        try:
+            row = json.loads(line)
+        except ValueError:
+            continue
+        if isinstance(row, dict) and "key" in row and "run" in row:
+            rows.append(row)
+    return rows
+
+
+def _open_table(path: Path, keep: list[dict]):
+    """results.jsonl with the kept rows (and nothing else), open for appending."""
+    try:
+        with open(path, "w") as fh:
+            fh.writelines(json.dumps(r) + "\n" for r in keep)
+        return open(path, "a", buffering=1)
+    except OSError as exc:
+        raise UserError(f"--out {path.parent}: cannot write {path.name}: "
+                        f"{exc.strerror or exc}") from None
+
+
+def _write_parquet(path: Path, rows: list[dict]) -> str | None:
+    try:
+        import pyarrow as pa
+        import pyarrow.parquet as pq
+    except ImportError:
+        return None
+    cols = list(dict.fromkeys(k for r in rows for k in r))
+    try:
+        pq.write_table(pa.table({k: [r.get(k) for r in rows] for k in cols}), path)
+    except (pa.ArrowException, OSError) as exc:
+        print(f"vcas hil sweep: warning: {path.name} not written: {exc}", file=sys.stderr)
+        return None
+    return str(path)
+
+
+# -- totals --------------------------------------------------------------------------------------
 def summarize(rows: list[dict]) -> dict:
     scored = [r for r in rows if r["family"] in ("CCRs", "CCRm", "CCRb")]
     fa = [r for r in rows if r["family"] == "false-activation"]
@@ -145,130 +287,162 @@ def summarize(rows: list[dict]) -> dict:
     return totals
 
 
+def summarize_noise(rows: list[dict]) -> list[dict]:
+    """Per noise cell (jitter, dropout, latency; seeds pooled): the totals of its runs."""
+    cells: dict[tuple, list[dict]] = {}
+    for r in rows:
+        if "jitter_pct" in r:
+            cells.setdefault((r["jitter_pct"], r["dropout_pct"], r["latency_ms"]), []).append(r)
+    out = []
+    for (j, d, lat), rs in sorted(cells.items()):
+        t = summarize(rs)
+        out.append({"jitter_pct": j, "dropout_pct": d, "latency_ms": lat,
+                    **{k: t[k] for k in ("runs", "scored_tests", "avoided", "collisions",
+                                         "undecided", "errors", "false_activation_cases",
+                                         "false_activations", "points_pct")}})
+    return out
+
+
+def _distinct_runs(specs: list[RunSpec]) -> int | None:
+    """How many of the planned runs are distinct tests, from hil.scenarios' count where it has
+    one (euro-ncap; a robustness run differs from every other one by its noise cell or seed)."""
+    import hil.scenarios as sc
+
+    fn = getattr(sc, "distinct_runs", None)
+    if fn is None or specs[0].tags:
+        return None
+    try:
+        n = fn([s.scenario for s in specs])
+    except Exception:  # noqa: BLE001 - an informational count must not fail a sweep
+        return None
+    return n if isinstance(n, int) else None
+
+
+# -- the sweep -----------------------------------------------------------------------------------
+@dataclass
+class _State:
+    specs: list[RunSpec]
+    rows: dict = field(default_factory=dict)  # index -> row
+    resumed: int = 0
+
+
 def run_sweep(name: str, out_dir: Path, *, jobs: int = 2, scorer: str = "ttc",
               sensor: str = "objects", config_data: dict | None = None,
               bench_data: dict | None = None, plots: bool = False, progress: bool = True,
-              only: list[str] | None = None) -> dict:
-    """Run the suite; write summary.json and summary.png under ``out_dir``; return the summary."""
+              only: list[str] | None = None, engine: str = "pool", address: str | None = None,
+              resume: bool = False) -> dict:
+    """Run the suite; write results.jsonl, summary.json, summary.png under ``out_dir``; return the
+    summary. Ctrl-C: :class:`SweepInterrupted` carrying the summary of what finished."""
     from hil.runner import make_out_dir
 
-    scenarios = suite(name)
+    if engine not in ENGINES:
+        raise UserError(f"--engine must be one of {', '.join(ENGINES)}, got '{engine}'")
+    specs = plan(name, bench_data)
     if only:
-        select_only(name, scenarios, only)  # every prefix must name a run, before anything runs
-        scenarios = [s for s in scenarios if any(s.name.startswith(p) for p in only)]
+        specs = select_only(name, specs, only)  # every prefix must name a run, before anything runs
     out_dir = Path(out_dir)
     make_out_dir(out_dir)
     make_out_dir(out_dir / "runs", option="--out (its runs/ folder)")
-    jobs_list = [(s, str(out_dir / "runs" / s.name), scorer, sensor, config_data or {},
-                  bench_data or {}, plots) for s in scenarios]
-    bar = _Progress(len(jobs_list)) if progress else None
-    t0 = time.perf_counter()
-    rows: list[dict] = []
-    if jobs <= 1:
-        for job in jobs_list:
-            rows.append(_work(job))
-            if bar:
-                bar.update(rows[-1])
-    else:
-        # import the heavy modules once, before forking, so workers start warm
-        import hil.runner  # noqa: F401
-        import vcas.backend  # noqa: F401
+    code = code_fingerprint()
+    jobs_list = []
+    for s in specs:
+        bench = _merge(bench_data or {}, s.bench)
+        key = _run_key({"scenario": {"name": s.scenario.name, **s.scenario.parameters()},
+                        "scorer": scorer, "sensor": sensor, "config": config_data or {},
+                        "bench": bench, "plots": plots, "code": code})
+        jobs_list.append((s.scenario, str(out_dir / "runs" / s.run_id), scorer, sensor,
+                          config_data or {}, bench, plots, key, s.run_id, dict(s.tags)))
+    st = _State(specs)
+    old = read_results(out_dir / "results.jsonl") if resume else []
+    by_key = {r["key"]: r for r in old if r.get("outcome") != "error"}
+    for i, job in enumerate(jobs_list):
+        if job[7] in by_key:
+            st.rows[i] = by_key[job[7]]
+    st.resumed = len(st.rows)
+    todo = [i for i in range(len(jobs_list)) if i not in st.rows]
+    # longest runs first keeps every worker busy to the end
+    todo.sort(key=lambda i: -jobs_list[i][0].duration_s)
+    table = _open_table(out_dir / "results.jsonl", [st.rows[i] for i in sorted(st.rows)])
+    bar = _Progress(len(jobs_list), done=st.resumed) if progress else None
 
-        ctx = multiprocessing.get_context("fork" if sys.platform.startswith("linux") else "spawn")
-        # longest runs first keeps both workers busy to the end
-        order = sorted(range(len(jobs_list)), key=lambda i: -jobs_list[i][0].duration_s)
-        with ProcessPoolExecutor(max_workers=jobs, mp_context=ctx) as pool:
-            futs = {pool.submit(_work, jobs_list[i]): i for i in order}
-            done: dict[int, dict] = {}
-            for f in as_completed(futs):
-                done[futs[f]] = f.result()
-                if bar:
-                    bar.update(done[futs[f]])
-        rows = [done[i] for i in range(len(jobs_list))]
-    wall = time.perf_counter() - t0
-    summary = {"suite": name, "scorer": scorer, "sensor": sensor, "jobs": jobs,
-               "wall_time_s": round(wall, 2), "totals": summarize(rows), "runs": rows,
-               "cpu_count": os.cpu_count()}
-    (out_dir / "summary.json").write_text(json.dumps(summary, indent=2) + "\n")
-    write_summary_plot(out_dir / "summary.png", summary)
-    summary["summary_png"] = str(out_dir / "summary.png")
+    def on_row(i: int, row: dict) -> None:
+        st.rows[i] = row
+        table.write(json.dumps(row) + "\n")
+        if bar:
+            bar.update(row)
+
+    t0 = time.perf_counter()
+    main_thread = threading.current_thread() is threading.main_thread()
+    sigint = signal.getsignal(signal.SIGINT) if main_thread else None
+    interrupted = False
+    try:
+        execute(_work, jobs_list, todo, on_row, engine=engine, jobs=jobs, address=address)
+    except KeyboardInterrupt:
+        interrupted = True
+    finally:
+        table.close()
+    try:
+        if bar and interrupted:
+            bar.stream.write("\n")
+        summary = _finish(name, out_dir, st, jobs_list, time.perf_counter() - t0, interrupted,
+                          scorer=scorer, sensor=sensor, jobs=jobs, engine=engine)
+    finally:
+        if main_thread and sigint is not None:
+            signal.signal(signal.SIGINT, sigint)  # a second Ctrl-C meant "now" until here
+    if interrupted:
+        raise SweepInterrupted(summary)
     return summary
 
 
-def write_summary_plot(path: Path, summary: dict) -> None:
-    """Heat maps of relative impact speed (0 = avoided) per test; false-activation table."""
-    import matplotlib
+def _finish(name, out_dir: Path, st: _State, jobs_list, wall_s: float, interrupted: bool, *,
+            scorer, sensor, jobs, engine) -> dict:
+    rows = [st.rows[i] for i in sorted(st.rows)]  # suite order
+    summary = {"suite": name, "scorer": scorer, "sensor": sensor, "jobs": jobs, "engine": engine,
+               "wall_time_s": round(wall_s, 2), "planned_runs": len(jobs_list),
+               "finished_runs": len(rows), "resumed_runs": st.resumed,
+               "interrupted": interrupted, "distinct_runs": _distinct_runs(st.specs),
+               "totals": summarize(rows), "cpu_count": os.cpu_count()}
+    if name in ROBUSTNESS:
+        summary["noise_cells"] = summarize_noise(rows)
+    summary["runs"] = rows
+    (out_dir / "summary.json").write_text(json.dumps(summary, indent=2) + "\n")
+    if rows:
+        (write_robustness_plot if name in ROBUSTNESS else write_summary_plot)(
+            out_dir / "summary.png", summary)
+        summary["summary_png"] = str(out_dir / "summary.png")
+    summary["results_jsonl"] = str(out_dir / "results.jsonl")
+    summary["results_parquet"] = _write_parquet(out_dir / "results.parquet", rows) if rows else None
+    return summary
 
-    matplotlib.use("Agg", force=True)
-    import matplotlib.pyplot as plt
-    import numpy as np
 
-    rows = summary["runs"]
-    ov = list(OVERLAPS_PCT)
+class _Progress:
+    """A one-line progress bar on stderr (a line per run when stderr is not a terminal)."""
 
-    def grid(family, cols, colkey):
-        g = np.full((len(ov), len(cols)), np.nan)
-        for r in rows:
-            if r["family"] != family or r.get("collision") is None:
-                continue
-            try:
-                i = ov.index(r["overlap_pct"])
-                j = cols.index(colkey(r))
-            except ValueError:
-                continue
-            g[i, j] = r["impact_speed_kmh"] or 0.0
-        return g
+    def __init__(self, total: int, stream=None, width: int = 30, done: int = 0) -> None:
+        stream = stream if stream is not None else sys.stderr
+        self.total, self.done, self.stream, self.width = total, done, stream, width
+        self.tty = hasattr(stream, "isatty") and stream.isatty()
+        self.t0 = time.perf_counter()
+        self.collisions = self.false_activations = 0
+        if done:
+            self.stream.write(f"resumed: {done}/{total} runs already in results.jsonl\n")
 
-    ccrs_cols = list(range(10, 55, 5))
-    ccrm_cols = list(range(30, 85, 5))
-    ccrb_cols = [(12.0, 2.0), (12.0, 6.0), (40.0, 2.0), (40.0, 6.0)]
-    panels = [
-        ("CCRs: ego km/h", ccrs_cols, grid("CCRs", ccrs_cols, lambda r: int(r["ego_speed_kmh"])),
-         [str(c) for c in ccrs_cols]),
-        ("CCRm: ego km/h (target 20)", ccrm_cols,
-         grid("CCRm", ccrm_cols, lambda r: int(r["ego_speed_kmh"])), [str(c) for c in ccrm_cols]),
-        ("CCRb: gap / target decel", ccrb_cols,
-         grid("CCRb", ccrb_cols, lambda r: (r["gap_m"], -r["target_accel_mps2"])),
-         [f"{g:.0f} m\n{d:.0f} m/s²" for g, d in ccrb_cols]),
-    ]
-    fa = [r for r in rows if r["family"] == "false-activation"]
-    fig = plt.figure(figsize=(15, 9))
-    gs = fig.add_gridspec(2, 3, width_ratios=[1.0, 1.2, 0.04], hspace=0.35, wspace=0.25)
-    vmax = max(10.0, max(((r.get("impact_speed_kmh") or 0.0) for r in rows), default=0.0))
-    slots = [gs[0, 0], gs[0, 1], gs[1, 0]]
-    im = None
-    for slot, (title, cols, g, labels) in zip(slots, panels):
-        ax = fig.add_subplot(slot)
-        im = ax.imshow(g, cmap="RdYlGn_r", vmin=0, vmax=vmax, aspect="auto")
-        ax.set_xticks(range(len(cols)), labels, fontsize=7)
-        ax.set_yticks(range(len(ov)), [f"{o:g} %" for o in ov], fontsize=8)
-        ax.set_ylabel("overlap", fontsize=8)
-        ax.set_title(title + "\nrelative impact speed km/h (ok = avoided)", fontsize=9)
-        for i in range(g.shape[0]):
-            for j in range(g.shape[1]):
-                v = g[i, j]
-                ax.text(j, i, "-" if math.isnan(v) else ("ok" if v == 0 else f"{v:.0f}"),
-                        ha="center", va="center", fontsize=7)
-    fig.colorbar(im, cax=fig.add_subplot(gs[:, 2]), label="relative impact speed (km/h)")
-    ax = fig.add_subplot(gs[1, 1])
-    ax.axis("off")
-    ax.set_title("false-activation cases (no PARTIAL/FULL request allowed)", fontsize=9)
-    cells = [[r["scenario"], r.get("outcome") or "", "YES" if r.get("false_activation") else "no",
-              "-" if r.get("first_warning_ttc_s") is None else f"{r['first_warning_ttc_s']:.2f}"]
-             for r in fa]
-    if cells:
-        tab = ax.table(cellText=cells, colLabels=["case", "outcome", "brake request",
-                                                  "first warning TTC (s)"],
-                       loc="center", cellLoc="left", colWidths=[0.36, 0.28, 0.16, 0.2])
-        tab.auto_set_font_size(False)
-        tab.set_fontsize(8)
-        tab.scale(1, 1.5)
-        for i, r in enumerate(fa, start=1):
-            tab[i, 2].set_facecolor("#f4a6a6" if r.get("false_activation") else "#b8e0b8")
-    t = summary["totals"]
-    fig.suptitle(f"Euro NCAP sweep, scorer {summary['scorer']}, sensor {summary['sensor']}: "
-                 f"{t['avoided']}/{t['scored_tests']} avoided, {t['collisions']} collisions, "
-                 f"{t['false_activations']}/{t['false_activation_cases']} false activations, "
-                 f"points {t['points']:.1f}/{t['max_points']:.0f} ({t['points_pct']} %)")
-    fig.savefig(path, dpi=80)
-    plt.close(fig)
+    def update(self, row: dict) -> None:
+        self.done += 1
+        if row.get("collision") and row.get("family") != "false-activation":
+            self.collisions += 1
+        if row.get("false_activation"):
+            self.false_activations += 1
+        frac = self.done / self.total
+        bar = "#" * int(frac * self.width) + "-" * (self.width - int(frac * self.width))
+        el = time.perf_counter() - self.t0
+        text = (f"[{bar}] {self.done}/{self.total} {el:5.1f}s  collisions {self.collisions} "
+                f"false activations {self.false_activations}  {row.get('run')}: "
+                f"{row.get('outcome')}")
+        if self.tty:
+            self.stream.write("\r" + text[:150].ljust(150))
+            if self.done == self.total:
+                self.stream.write("\n")
+        else:
+            self.stream.write(text + "\n")
+        self.stream.flush()

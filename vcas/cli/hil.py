@@ -5,8 +5,9 @@
                  [--bus virtual|socketcan:CH | -i IFACE -c CH] [--fault NAME[:ARG][@WHEN] ...]
                  [--out DIR] [--realtime] [--config FILE] [--param section.key=value ...]
                  [--bench key=value ...] [--trace NAME] [--no-plot] [--json]
-    vcas hil sweep euro-ncap [--jobs N] [--out DIR] [--scorer ...] [--sensor ...] [--config FILE]
-                 [--param ...] [--bench ...] [--plots] [--only PREFIX ...]
+    vcas hil sweep euro-ncap|robustness|robustness-mini [--jobs N] [--engine pool|ray]
+                 [--address ADDR] [--resume] [--out DIR] [--scorer ...] [--sensor ...]
+                 [--config FILE] [--param ...] [--bench ...] [--plots] [--only PREFIX ...] [--json]
 
 See README "Closed-loop HIL bench". Every user mistake (unknown scenario, bad --set / --fault / --param,
 a fault timed at or after the scenario's duration_s, --out naming a file, --only naming no run) is
@@ -62,16 +63,38 @@ def add_subparser(subparsers) -> argparse.ArgumentParser:
     run.add_argument("--json", action="store_true", help="print report.json instead of the paragraph")
     run.set_defaults(func=_run)
 
-    sw = sub.add_parser("sweep", help="run a whole test suite (euro-ncap)")
-    sw.add_argument("suite", help="euro-ncap: every CCRs, CCRm, CCRb test at every overlap and "
-                                  "every false-activation case")
-    sw.add_argument("--jobs", type=int, default=2, metavar="N", help="worker processes (default 2)")
+    sw = sub.add_parser(
+        "sweep", help="run a whole test suite (euro-ncap, robustness) on a process pool or Ray",
+        description="Run every run of a suite: euro-ncap (every CCRs, CCRm, CCRb test at every "
+                    "overlap and every false-activation case, 126 runs), robustness (the Euro "
+                    "NCAP tests at 100 %% overlap and the false-activation cases x box jitter "
+                    "0/5/10 %% x dropouts 0/10/20 %% x extra latency 0/50/100/150 ms x 2 seeds, "
+                    "2160 runs) or robustness-mini (24 runs). Rows stream into OUT/results.jsonl "
+                    "as runs finish; OUT/summary.json and OUT/summary.png at the end, also after "
+                    "Ctrl-C (for the runs that finished).")
+    sw.add_argument("suite", help="euro-ncap, robustness or robustness-mini")
+    sw.add_argument("--jobs", type=int, default=2, metavar="N",
+                    help="worker processes, or Ray CPUs of a local Ray (default 2)")
+    sw.add_argument("--engine", default="pool", choices=("pool", "ray"),
+                    help="pool: worker processes on this machine (default); ray: Ray tasks, on a "
+                         "local Ray bound to 127.0.0.1 or on the cluster at --address "
+                         "(needs the scale extra: pip install -e '.[scale]')")
+    sw.add_argument("--address", default=None, metavar="ADDR",
+                    help="with --engine ray: the Ray cluster to run on (HOST:PORT or ray://...); "
+                         "default: start a local Ray with --jobs CPUs")
+    sw.add_argument("--resume", action="store_true",
+                    help="keep the runs already in OUT/results.jsonl that were made with the same "
+                         "settings and code, and run only the rest (default: start afresh)")
     sw.add_argument("--out", type=Path, default=None, metavar="DIR",
-                    help="output directory (default: out/sweep-SCORER)")
+                    help="output directory (default: out/sweep-SCORER, robustness suites "
+                         "out/SUITE-SCORER)")
     _common(sw)
     sw.add_argument("--plots", action="store_true", help="also write report.png for every run")
     sw.add_argument("--only", action="append", default=[], metavar="PREFIX",
-                    help="only runs whose id starts with PREFIX (repeatable), e.g. ccrb-")
+                    help="only runs whose id starts with PREFIX (repeatable), e.g. ccrb-; in a "
+                         "robustness suite also a noise tag, e.g. j10-d20-")
+    sw.add_argument("--json", action="store_true",
+                    help="print summary.json (totals and every row) instead of the summary line")
     sw.set_defaults(func=_sweep)
     p.set_defaults(func=lambda args: (p.print_help(), 2)[1])
     return p
@@ -183,8 +206,9 @@ def _list(args) -> int:
     for name, (syntax, when, what) in FAULTS.items():
         spec = name + (":" + syntax if syntax else "")
         print(f"    {spec:34s} {what}" + (f" (default @{when})" if when else ""))
-    print("\nEuro NCAP sweep: `vcas hil sweep euro-ncap` (CCRs 10..50, CCRm 30..80, CCRb 12/40 m x "
-          "2/6 m/s^2, overlaps -75/-50/50/75/100 %, plus every false-activation case)")
+    print("\nsweeps: `vcas hil sweep euro-ncap` (CCRs 10..50, CCRm 30..80, CCRb 12/40 m x "
+          "2/6 m/s^2, overlaps -75/-50/50/75/100 %, plus every false-activation case); "
+          "`vcas hil sweep robustness` (those at 100 % x box jitter x dropouts x latency x seeds)")
     return 0
 
 
@@ -216,29 +240,61 @@ def _run(args) -> int:
 
 
 def _sweep(args) -> int:
-    from hil.sweep import run_sweep
+    import sys
+
+    from hil.sweep import SweepInterrupted, run_sweep
 
     if args.jobs < 1:
         raise UserError(f"--jobs must be >= 1, got {args.jobs}")
+    if args.address is not None and args.engine != "ray":
+        raise UserError("--address needs --engine ray")
     _, bench_data = _bench(args)
     data = _config_data(args)
     app = _app_config(data, args)  # typos fail here, once, not in every worker
     from dbc import load_database
 
     load_database(app.can.dbc_path)  # so does a DBC that breaks the contract (one line)
-    out = args.out if args.out is not None else Path("out") / f"sweep-{args.scorer}"
-    summary = run_sweep(args.suite, out, jobs=args.jobs, scorer=args.scorer, sensor=args.sensor,
-                        config_data=data, bench_data=bench_data, plots=args.plots,
-                        only=args.only or None)
+    out = args.out if args.out is not None else Path("out") / (
+        f"sweep-{args.scorer}" if args.suite == "euro-ncap" else f"{args.suite}-{args.scorer}")
+    try:
+        summary = run_sweep(args.suite, out, jobs=args.jobs, scorer=args.scorer,
+                            sensor=args.sensor, config_data=data, bench_data=bench_data,
+                            plots=args.plots, only=args.only or None, engine=args.engine,
+                            address=args.address, resume=args.resume)
+    except SweepInterrupted as exc:
+        s = exc.summary
+        if args.json:
+            print(json.dumps(s, indent=2))
+        print(f"interrupted after {s['finished_runs']} of {s['planned_runs']} runs; "
+              f"{sweep_line(s, args, out)}; rerun with --resume to finish", file=sys.stderr)
+        return 130
+    if args.json:
+        print(json.dumps(summary, indent=2))
+    else:
+        print(sweep_line(summary, args, out) + ".")
+    return 1 if summary["totals"]["errors"] else 0
+
+
+def sweep_line(summary: dict, args, out: Path) -> str:
+    """The one line `vcas hil sweep` prints (without the final full stop)."""
     t = summary["totals"]
-    print(f"euro-ncap sweep (scorer {args.scorer}, sensor {args.sensor}, {args.jobs} jobs): "
-          f"{t['runs']} runs in {summary['wall_time_s']:.1f} s; {t['avoided']}/{t['scored_tests']} "
-          f"tests avoided, {t['collisions']} collisions, {t['false_activations']}/"
-          f"{t['false_activation_cases']} false activations, Euro NCAP points "
-          f"{t['points']:.2f}/{t['max_points']:.0f} ({t['points_pct']} %)"
-          + (f", {t['errors']} runs FAILED" if t["errors"] else "")
-          + f". Summary: {out / 'summary.json'}  Plot: {out / 'summary.png'}")
-    return 1 if t["errors"] else 0
+    how = f"{args.jobs} jobs" if args.engine == "pool" else \
+        (f"ray at {args.address}" if args.address else f"local ray, {args.jobs} CPUs")
+    distinct = summary.get("distinct_runs")
+    resumed = summary.get("resumed_runs") or 0
+    return (f"{summary['suite']} sweep (scorer {args.scorer}, sensor {args.sensor}, {how}): "
+            f"{t['runs']} runs"
+            + (f" ({distinct} distinct)" if distinct is not None else "")
+            + (f", {resumed} of them resumed from results.jsonl" if resumed else "")
+            + f" in {summary['wall_time_s']:.1f} s; {t['avoided']}/{t['scored_tests']} "
+            f"tests avoided, {t['collisions']} collisions, {t['false_activations']}/"
+            f"{t['false_activation_cases']} false activations, Euro NCAP points "
+            f"{t['points']:.2f}/{t['max_points']:.0f} ({t['points_pct']} %)"
+            + (f", {t['errors']} runs FAILED" if t["errors"] else "")
+            + f". Results: {out / 'results.jsonl'}"
+            + (f" (+ {Path(summary['results_parquet']).name})"
+               if summary.get("results_parquet") else "")
+            + f"  Summary: {out / 'summary.json'}  Plot: {out / 'summary.png'}")
 
 
 def handler(args) -> int:

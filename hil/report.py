@@ -34,8 +34,8 @@ from pathlib import Path
 
 import numpy as np
 
-__all__ = ["ECU_STATE_NAMES", "POINT_BANDS", "build_report", "euro_ncap_points", "outcome_line",
-           "write_plot"]
+__all__ = ["ECU_STATE_NAMES", "ECU_STATUS_STALE_CYCLES", "POINT_BANDS", "build_report",
+           "ecu_state_series", "euro_ncap_points", "outcome_line", "write_plot"]
 
 #: (relative impact speed below, km/h) -> fraction of the test's points
 POINT_BANDS = ((5.0, 1.0), (15.0, 0.75), (30.0, 0.5), (40.0, 0.25))
@@ -105,6 +105,8 @@ def build_report(*, scenario, opts, world, events, timeline, recorder, taps, req
                    "target_start_y_m": round(scn.target_start_y_m, 3)},
         "scorer": opts.scorer,
         "sensor": opts.sensor,
+        # the confidence from which the policy requests PARTIAL (report.png draws it)
+        "policy_brake_confidence": _brake_confidence(opts),
         "bus": opts.bus.label if opts.bus.channel else f"virtual:{channel}",
         "faults": opts.faults.specs,
         "outcome": outcome,
@@ -172,6 +174,15 @@ def build_report(*, scenario, opts, world, events, timeline, recorder, taps, req
     return rep
 
 
+def _brake_confidence(opts) -> float:
+    policy = getattr(getattr(opts, "app_config", None), "policy", None)
+    if policy is None:
+        from actuation.policy import PolicyConfig
+
+        policy = PolicyConfig()
+    return float(policy.brake_confidence)
+
+
 def outcome_line(rep: dict) -> str:
     """The one-paragraph outcome ``vcas hil run`` prints."""
     def first(what, label):
@@ -215,8 +226,62 @@ def outcome_line(rep: dict) -> str:
     return head + what + tail
 
 
+#: report.png draws ECU_STATE as unknown once no BRAKE_ECU_STATUS came for this many cycles
+ECU_STATUS_STALE_CYCLES = 3
+
+
+def ecu_state_series(t_s, sampled_state, status_t_s, stale_s: float):
+    """ECU_STATE per sample time as a receiver knows it: the sampled state while a status frame
+    came within ``stale_s`` before the sample, else -1 (unknown: no status yet, or none since
+    ``stale_s``). ``status_t_s``: times of the status frames on the bus (sorted)."""
+    t = np.asarray(t_s, dtype=float)
+    out = np.asarray(sampled_state, dtype=float).copy()
+    st = np.asarray(status_t_s, dtype=float)
+    k = np.searchsorted(st, t + 1e-9, side="right") - 1  # last status at or before each sample
+    last = np.where(k >= 0, st[np.clip(k, 0, None)] if len(st) else 0.0, -np.inf)
+    out[(k < 0) | (t - last > stale_s + 1e-9)] = -1
+    return out
+
+
+def _status_times(rep: dict, db=None) -> list[float] | None:
+    """Run times of every BRAKE_ECU_STATUS frame in the run's trace; None if it cannot be read."""
+    try:
+        from dbc import load_database
+        from hil.trace import read_trace
+
+        db = db or load_database()
+        sid = db.get_message_by_name("BRAKE_ECU_STATUS").frame_id
+        off = rep.get("trace_offset_s") or 0.0
+        return sorted(m.timestamp - off for m in read_trace(rep["trace"])
+                      if m.arbitration_id == sid and not m.is_error_frame)
+    except Exception:  # noqa: BLE001 - the plot then shows the sampled state as it is
+        return None
+
+
+def _fault_starts(rep: dict) -> list[tuple[str, float]]:
+    """(spec, start time) of each fault that started; @brake faults at the gateway's first brake."""
+    from hil.faults import parse_faults
+
+    try:
+        plan = parse_faults(rep.get("faults") or [])
+    except Exception:  # noqa: BLE001 - a report from an older run: no markers
+        return []
+    out = []
+    for f in plan.faults:
+        at = f.at_s if f.at_s is not None else rep.get("gateway_first_brake_t_s")
+        if at is not None and f.spec not in (rep.get("faults_not_fired") or []):
+            out.append((f.spec, float(at)))
+    return out
+
+
+def _legend(ax) -> None:
+    # outside the axes, to the right: a legend never covers a curve
+    ax.legend(loc="upper left", bbox_to_anchor=(1.01, 1.0), fontsize=8, borderaxespad=0.0)
+
+
 def write_plot(path: str | Path, timeline, rep: dict) -> None:
-    """report.png: gap, TTC, confidence, request mode, requested vs actual decel, speeds."""
+    """report.png: gap, TTC, confidence with the brake threshold, REQUEST_MODE, ECU_STATE (unknown
+    while no status comes), requested vs actual decel, speeds; fault starts and contact marked."""
     import matplotlib
 
     matplotlib.use("Agg", force=True)
@@ -224,48 +289,41 @@ def write_plot(path: str | Path, timeline, rep: dict) -> None:
 
     d = timeline.arrays()
     t = d["t_s"]
-    fig, axes = plt.subplots(6, 1, figsize=(9, 12), sharex=True)
+    fig, axes = plt.subplots(7, 1, figsize=(11, 13.5), sharex=True,
+                             gridspec_kw={"height_ratios": [1, 1, 1, 0.8, 0.8, 1, 1]})
     ax = axes[0]
     ax.plot(t, d["gap_m"], label="gap (longitudinal)")
     ax.plot(t, d["clearance_m"], "--", label="clearance (footprints)")
     ax.set_ylabel("m")
-    ax.legend(loc="upper right", fontsize=8)
     ax = axes[1]
     ax.plot(t, d["ttc_true_s"], label="true TTC")
     ax.plot(t, d["ttc_est_s"], ".", ms=2, label="perceived TTC")
     ax.set_ylim(0, 8)
     ax.set_ylabel("s")
-    ax.legend(loc="upper right", fontsize=8)
     ax = axes[2]
     ax.plot(t, d["confidence"], label="collision confidence")
     ax.plot(t, d["pwm_duty_pct"] / 100.0, "--", label="PWM duty / 100")
+    thr = rep.get("policy_brake_confidence") or 0.6
+    ax.axhline(thr, color="k", ls=":", lw=1, label=f"brake threshold {thr:.0%} (PARTIAL)")
     ax.set_ylim(-0.05, 1.05)
-    ax.legend(loc="upper right", fontsize=8)
     ax = axes[3]
     ax.step(t, d["req_mode"], where="post", color="C0", label="REQUEST_MODE on the bus")
     ax.set_yticks(range(len(MODE_NAMES)), MODE_NAMES, fontsize=7)
-    ax.set_ylim(-0.5, 5.5)
-    ax2 = ax.twinx()
-    ax2.step(t, d["ecu_state"], where="post", color="C3", alpha=0.7, label="ECU_STATE on the bus")
-    ax2.set_yticks(range(len(ECU_STATE_NAMES)), ECU_STATE_NAMES, fontsize=7)
-    ax2.set_ylim(-0.5, 5.5)
-    ax.legend(loc="upper left", fontsize=8)
-    ax2.legend(loc="upper right", fontsize=8)
-    ax = axes[4]
+    ax.set_ylim(-0.5, len(MODE_NAMES) - 0.5)
+    _ecu_axis(axes[4], t, d, rep)
+    ax = axes[5]
     ax.step(t, d["req_decel_mps2"], where="post", label="requested TARGET_DECEL")
     ax.plot(t, d["actual_decel_mps2"], label="ACTUAL_DECEL (applied)")
     ax.set_ylabel("m/s^2")
-    ax.legend(loc="upper right", fontsize=8)
-    ax = axes[5]
+    ax = axes[6]
     ax.plot(t, d["ego_speed_kmh"], label="ego")
     ax.plot(t, d["target_speed_kmh"], label="target")
     ax.set_ylabel("km/h")
     ax.set_xlabel("simulated time (s)")
-    ax.legend(loc="upper right", fontsize=8)
+    _markers(axes, rep)
     for a in axes:
         a.grid(alpha=0.3)
-        if rep.get("collision_t_s") is not None:
-            a.axvline(rep["collision_t_s"], color="r", alpha=0.5)
+        _legend(a)
     title = f"{rep['scenario']}: {rep['outcome']}"
     if rep["collision"]:
         title += f" at {rep['impact_speed_kmh']:.1f} km/h"
@@ -274,3 +332,35 @@ def write_plot(path: str | Path, timeline, rep: dict) -> None:
     fig.tight_layout()
     fig.savefig(path, dpi=80)
     plt.close(fig)
+
+
+def _ecu_axis(ax, t, d, rep: dict) -> None:
+    """ECU_STATE on its own axis, with "unknown" below INIT while no status frame comes."""
+    from dbc import load_database
+
+    db = load_database()
+    cycle_s = (db.get_message_by_name("BRAKE_ECU_STATUS").cycle_time or 10) / 1000.0
+    times = _status_times(rep, db)
+    state = d["ecu_state"] if times is None else \
+        ecu_state_series(t, d["ecu_state"], times, ECU_STATUS_STALE_CYCLES * cycle_s)
+    state = np.asarray(state, dtype=float)
+    ax.step(t, np.where(state < 0, np.nan, state), where="post", color="C3",
+            label="ECU_STATE on the bus")
+    unknown = np.where(state < 0, -1.0, np.nan)
+    ax.step(t, unknown, where="post", color="0.4", lw=3,
+            label=f"unknown (no status for > {ECU_STATUS_STALE_CYCLES} cycles)")
+    ax.set_yticks(range(-1, len(ECU_STATE_NAMES)), ["unknown", *ECU_STATE_NAMES], fontsize=7)
+    ax.set_ylim(-1.5, len(ECU_STATE_NAMES) - 0.5)
+
+
+def _markers(axes, rep: dict) -> None:
+    """Fault starts (purple, dashed) and the contact (red), on every axis, labelled once."""
+    for k, (spec, at) in enumerate(_fault_starts(rep)):
+        for i, a in enumerate(axes):
+            a.axvline(at, color="tab:purple", ls="--", lw=1.2,
+                      label=f"fault {spec} from {at:.2f} s" if i == 0 else None)
+    if rep.get("collision_t_s") is not None:
+        for i, a in enumerate(axes):
+            a.axvline(rep["collision_t_s"], color="r", alpha=0.6,
+                      label=(f"contact at {rep['collision_t_s']:.2f} s, "
+                             f"{rep['impact_speed_kmh']:.1f} km/h") if i == 0 else None)

@@ -123,7 +123,7 @@ def plan(name: str, bench_data: dict | None = None) -> list[RunSpec]:
     from hil.sensors import SensorConfig
 
     lat0_s = float(((bench_data or {}).get("sensor") or {}).get("latency_s",
-                                                                 SensorConfig.latency_s))
+                                                                 SensorConfig().latency_s))
     specs = []
     for j in grid["jitter_pct"]:
         for d in grid["dropout_pct"]:

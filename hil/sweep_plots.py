@@ -210,8 +210,9 @@ def write_robustness_plot(path: Path, summary: dict) -> None:
         if summary.get("interrupted") else "")
     fig.suptitle(f"{head}, scorer {summary['scorer']}, sensor {summary['sensor']}: "
                  f"{t['avoided']}/{t['scored_tests']} AEB runs avoided, "
-                 f"{t['false_activations']}/{t['false_activation_cases']} false activations "
-                 f"(green: all passed; yellow to dark red: share failed)", fontsize=10)
-    fig.tight_layout(rect=(0, 0, 1, 0.95))
+                 f"{t['false_activations']}/{t['false_activation_cases']} false activations\n"
+                 f"per noise cell, seeds pooled (green: every run passed; yellow to dark red: the "
+                 f"share that failed)", fontsize=10)
+    fig.tight_layout(rect=(0, 0, 1, 0.93))
     fig.savefig(path, dpi=80)
     plt.close(fig)

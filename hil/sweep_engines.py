@@ -172,8 +172,8 @@ def _pool_loop(ctx, work, jobs_list, todo: deque, workers: list, guard, on_row: 
             try:
                 index, row = w.conn.recv()
             except (EOFError, OSError):  # the worker died with this run
-                index, row = w.index, _died_row(jobs_list[w.index], w.proc)
                 w.proc.join(timeout=1.0)
+                index, row = w.index, _died_row(jobs_list[w.index], w.proc)
                 w.conn.close()
                 workers[workers.index(w)] = fresh = _Worker(ctx, work)
                 guard.procs.append(fresh.proc)

@@ -37,9 +37,16 @@ def _bad_cmap():
                                                      (0.25, 0.45, 0.65, 0.85, 1.0)])
 
 
+def _luminance(rgb) -> float:
+    """WCAG relative luminance of an sRGB colour (components 0..1)."""
+    lin = [c / 12.92 if c <= 0.03928 else ((c + 0.055) / 1.055) ** 2.4 for c in rgb[:3]]
+    return 0.2126 * lin[0] + 0.7152 * lin[1] + 0.0722 * lin[2]
+
+
 def _text_colour(rgba) -> str:
-    r, g, b = rgba[:3]
-    return "black" if 0.299 * r + 0.587 * g + 0.114 * b > 0.55 else "white"
+    """Black or white, whichever contrasts more with the cell (WCAG contrast ratio)."""
+    lum = _luminance(rgba)
+    return "black" if (lum + 0.05) / 0.05 >= 1.05 / (lum + 0.05) else "white"
 
 
 def _cells(ax, values, labels, passed, vmax: float, cmap) -> None:

@@ -8,7 +8,8 @@ PIP    := $(PY) -m pip
 TORCH  ?= torch==2.13.0
 # Extras installed with the project. Core-only check on another Python, without torch:
 #   make test PYTHON=python3.10 VENV=.venv310 TORCH= EXTRAS=onnx,dev
-EXTRAS ?= perception,onnx,dev
+# scale = Ray (about 250 MB, no torch) for `vcas hil sweep --engine ray` and its tests.
+EXTRAS ?= perception,onnx,dev,scale
 # MF4 traces need asammdf, but python-can imports asammdf (and pandas) at `import can` whenever
 # it is installed: +1 s and ~100 MB for every process. So it lives in a venv of its own, used
 # only by the MF4 tests, and the main venv stays what a gateway runs.

@@ -9,7 +9,9 @@
     hil.trace      the recorder: trace file with simulated time, counts, E2E check
     hil.runner     one closed-loop run (virtual bus or socketcan with `vcas ecu` as a process)
     hil.report     report.json / report.png, Euro NCAP points
-    hil.sweep      `vcas hil sweep euro-ncap`
+    hil.sweep      `vcas hil sweep euro-ncap|robustness`: suites, results.jsonl, resume, totals
+    hil.sweep_engines  where a sweep's runs execute: this process, a process pool, or Ray
+    hil.sweep_plots    summary.png: Euro NCAP impact-speed and robustness noise-cell heat maps
 
 May import everything (vcas, actuation, firmware_sim, dbc); nothing imports hil.
 """

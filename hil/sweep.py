@@ -24,7 +24,8 @@ Output, under ``out_dir``:
 
 * ``runs/<id>/``: each run's trace and report.json (report.png with ``plots=True``);
 * ``results.jsonl``: one row per finished run, appended and flushed as it finishes (in the order
-  runs finish), so an interrupted or killed sweep loses at most the runs in flight;
+  runs finish), so an interrupted or killed sweep loses at most the runs in flight; resumed, it
+  also keeps the rows of runs this sweep does not plan (another ``--only``);
 * ``results.parquet``: the same table at the end, when pyarrow is installed (optional);
 * ``summary.json``: the rows in suite order plus totals (robustness: also per noise cell), and
   ``interrupted``, ``planned_runs``, ``resumed_runs``;
@@ -36,7 +37,8 @@ planned run are kept and that run is skipped. The key is a hash of everything th
 run's result: the scenario's parameters, scorer, sensor, the config and bench data, and the
 source code of the bench and of the code under test (``hil``, ``vcas``, ``actuation``,
 ``firmware_sim``, ``dbc``), so a row made with other settings or other code is never reused.
-``error`` rows are run again. Without ``resume`` the table starts empty.
+``error`` rows are run again, and so is a run whose row has another key (its old row leaves the
+table). Without ``resume`` the table starts empty.
 
 Results do not depend on the engine or the number of workers: a run is a pure function of its
 job (every random draw is seeded from the bench config); only ``wall_time_s`` and the paths
@@ -362,7 +364,11 @@ def run_sweep(name: str, out_dir: Path, *, jobs: int = 2, scorer: str = "ttc",
     todo = [i for i in range(len(jobs_list)) if i not in st.rows]
     # longest runs first keeps every worker busy to the end
     todo.sort(key=lambda i: -jobs_list[i][0].duration_s)
-    table = _open_table(out_dir / "results.jsonl", [st.rows[i] for i in sorted(st.rows)])
+    # with resume the table keeps every row it had, less the runs about to be made again (their
+    # rows from other settings or code, and errors): a sweep resumed with another --only adds
+    planned = {job[8] for job in jobs_list}
+    keep = [st.rows[i] for i in sorted(st.rows)] + [r for r in old if r["run"] not in planned]
+    table = _open_table(out_dir / "results.jsonl", keep)
     bar = _Progress(len(jobs_list), done=st.resumed) if progress else None
 
     def on_row(i: int, row: dict) -> None:
@@ -411,7 +417,9 @@ def _finish(name, out_dir: Path, st: _State, jobs_list, wall_s: float, interrupt
             out_dir / "summary.png", summary)
         summary["summary_png"] = str(out_dir / "summary.png")
     summary["results_jsonl"] = str(out_dir / "results.jsonl")
-    summary["results_parquet"] = _write_parquet(out_dir / "results.parquet", rows) if rows else None
+    table = read_results(out_dir / "results.jsonl")
+    summary["results_parquet"] = _write_parquet(out_dir / "results.parquet", table) \
+        if table else None
     return summary
 
 

@@ -138,6 +138,10 @@ def test_resume_skips_finished_runs_and_reruns_what_changed(tmp_path, capsys):
     again = run_sweep("euro-ncap", out, jobs=1, only=["ccrs-20kmh-100pct"], progress=False,
                       resume=True, config_data={"policy": {"min_hold_s": 0.5}})
     assert again["resumed_runs"] == 0 and report.stat().st_mtime_ns != mtime
+    # ... and a resumed sweep of a subset keeps the rows of the runs it did not plan
+    rows = {r["run"]: r for r in read_results(table)}
+    assert sorted(rows) == ["ccrs-20kmh-100pct", "ccrs-25kmh-100pct", "fa-following-2s"]
+    assert rows["ccrs-20kmh-100pct"]["key"] == again["runs"][0]["key"] != first["runs"][0]["key"]
     # without --resume the table starts afresh
     fresh = run_sweep("euro-ncap", out, jobs=1, only=["fa-following-2s"], progress=False)
     assert fresh["resumed_runs"] == 0 and [r["run"] for r in read_results(table)] == \

@@ -388,8 +388,11 @@ def run_sweep(name: str, out_dir: Path, *, jobs: int = 2, scorer: str = "ttc",
     finally:
         table.close()
     try:
-        if bar and interrupted:
-            bar.stream.write("\n")
+        if bar and interrupted:  # at once: the summary plot takes a few seconds more
+            bar.stream.write(f"\ninterrupted after {len(st.rows) - st.resumed} new runs (queued "
+                             f"runs cancelled, runs in flight stopped); writing the summary of the "
+                             f"{len(st.rows)} finished ...\n")
+            bar.stream.flush()
         summary = _finish(name, out_dir, st, jobs_list, time.perf_counter() - t0, interrupted,
                           scorer=scorer, sensor=sensor, jobs=jobs, engine=engine)
     finally:

@@ -310,7 +310,7 @@ def _distinct_runs(specs: list[RunSpec]) -> int | None:
     one (euro-ncap; a robustness run differs from every other one by its noise cell or seed)."""
     import hil.scenarios as sc
 
-    fn = getattr(sc, "distinct_runs", None)
+    fn = getattr(sc, "count_distinct", None)
     if fn is None or specs[0].tags:
         return None
     try:

@@ -13,6 +13,7 @@ Suites (:data:`SUITES`):
   (1 sigma per edge), dropouts ``sensor.dropout_pct`` 0/10/20 %, extra latency 0/50/100/150 ms
   on top of the bench's ``sensor.latency_s`` (50 ms by default), sensor seeds 1 and 2: 36 noise
   cells, 2,160 runs. Run id ``SCENARIO.jJ-dD-lL-sS``, e.g. ``ccrs-40kmh-100pct.j5-d10-l100-s1``.
+  The grid's values replace the user's ``--bench sensor.noise_rel_pct / dropout_pct / seed``.
 * ``robustness-mini``: the same machinery on 3 scenarios x 2 x 2 x 2 noise levels x 1 seed
   (24 runs), for tests and a quick look.
 

@@ -18,8 +18,9 @@ costs its run an ``error`` row and is replaced.
 ``ray``: the same jobs as Ray tasks (one CPU each). Without ``address`` a local Ray is started with
 ``jobs`` CPUs, bound to 127.0.0.1 only (see :func:`_init_ray`), no dashboard, no usage statistics,
 and shut down afterwards; with ``address`` the sweep connects to that cluster and nowhere else
-(the cluster's nodes need this project installed, importable as ``hil``). Ctrl-C cancels every
-task not finished.
+(the cluster's nodes need this project installed, importable as ``hil``; each run's files,
+``runs/<id>/``, are written on the node that ran it, under the same path, while its row comes
+back here). Ctrl-C cancels every task not finished.
 """
 from __future__ import annotations
 
@@ -45,10 +46,12 @@ def execute(work: Callable[[tuple], dict], jobs_list: list[tuple], order: list[i
             on_row: OnRow, *, engine: str = "pool", jobs: int = 2,
             address: str | None = None) -> None:
     """Run ``work(jobs_list[i])`` for every i in ``order``; ``on_row(i, row)`` as each ends."""
+    if engine not in ENGINES:
+        raise UserError(f"--engine must be one of {', '.join(ENGINES)}, got '{engine}'")
+    if not order:  # everything resumed: no Ray to start, no workers to fork
+        return
     if engine == "ray":
         _run_ray(work, jobs_list, order, on_row, jobs=jobs, address=address)
-    elif engine != "pool":
-        raise UserError(f"--engine must be one of {', '.join(ENGINES)}, got '{engine}'")
     elif jobs <= 1 or len(order) <= 1:
         with _urgent_second_interrupt():
             for i in order:

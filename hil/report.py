@@ -73,6 +73,50 @@ def build_report(*, scenario, opts, world, events, timeline, recorder, taps, req
                  pwm, ecu, ecu_node, db, t_end_s, frames_processed, wall_s, loop_wall_s,
                  channel, sent, camera, loop_cpu_s=None, decided=True) -> dict:
     scn = scenario
+    # what report.png draws beyond the report (the threshold of the confidence axis); kept off
+    # report.json, whose fields stay those of the runs recorded before
+    timeline.plot_brake_confidence = _brake_confidence(opts)
+    gw = taps.get("gateway")
+    rep = {
+        **_run_fields(scn, opts, channel),
+        **_outcome_fields(scn, world, events, decided),
+        **_brake_fields(events, world, timeline, pwm),
+        **_ecu_fields(events, ecu, db),
+        "gateway_final_fault_code": supervisor.status.fault_code,
+        "gateway_stats": requester.stats,
+        **_bus_fields(recorder, sent, gw),
+        "perception_frames": frames_processed,
+        "sensor_detections": camera.sensor.detected,
+        "sensor_dropouts": camera.sensor.dropped,
+        "sim_time_s": _r(t_end_s),
+        "wall_time_s": _r(wall_s),
+        # simulated seconds per second of the closed loop (set-up and report excluded); the CPU
+        # figure is what the loop costs when the machine is shared
+        "realtime_factor": _r(t_end_s / loop_wall_s if loop_wall_s > 0 else None, 2),
+        "realtime_factor_cpu": _r(t_end_s / loop_cpu_s if loop_cpu_s else None, 2),
+        "trace": str(recorder.path),
+        "trace_offset_s": _r(recorder.time_offset_s, 6),  # trace time of the run's t = 0
+        "plot": None,
+    }
+    return rep
+
+
+def _run_fields(scn, opts, channel) -> dict:
+    return {
+        "scenario": scn.name,
+        "family": scn.family,
+        "description": scn.description,
+        "params": {**scn.parameters(), "start_gap_m": round(scn.start_gap_m, 3),
+                   "target_start_y_m": round(scn.target_start_y_m, 3)},
+        "scorer": opts.scorer,
+        "sensor": opts.sensor,
+        "bus": opts.bus.label if opts.bus.channel else f"virtual:{channel}",
+        "faults": opts.faults.specs,
+    }
+
+
+def _outcome_fields(scn, world, events, decided: bool) -> dict:
+    """Outcome, contact, first warning/brake and the Euro NCAP points."""
     rel_speed_kmh = scn.ego_speed_kmh - scn.target_speed_kmh
     impact = (world.impact_speed_mps or 0.0) * 3.6 if world.collision else 0.0
     brake_requested = events.brake_frames > 0
@@ -85,30 +129,9 @@ def build_report(*, scenario, opts, world, events, timeline, recorder, taps, req
     else:
         outcome = "false activation" if brake_requested else (
             "collision" if world.collision else "no brake request")
-    fault_codes = [str(c) for c in (db.get_message_by_name("VCAS_HEARTBEAT")
-                                    .get_signal_by_name("FAULT_CODE").choices or {}).values()]
-    system_states = ("INIT", "OK", "DEGRADED", "FAULT", "SHUTDOWN")
-
-    # every frame on the bus came from one of the senders we count
-    recorded = {f"0x{k:03X}": v for k, v in sorted(recorder.counts.items())}
-    sent_total: dict[int, int] = {}
-    for per_id in sent.values():
-        for aid, n in per_id.items():
-            sent_total[aid] = sent_total.get(aid, 0) + n
     fw = events.first_warning
     fb = events.first_brake
-    rep = {
-        "scenario": scn.name,
-        "family": scn.family,
-        "description": scn.description,
-        "params": {**scn.parameters(), "start_gap_m": round(scn.start_gap_m, 3),
-                   "target_start_y_m": round(scn.target_start_y_m, 3)},
-        "scorer": opts.scorer,
-        "sensor": opts.sensor,
-        # the confidence from which the policy requests PARTIAL (report.png draws it)
-        "policy_brake_confidence": _brake_confidence(opts),
-        "bus": opts.bus.label if opts.bus.channel else f"virtual:{channel}",
-        "faults": opts.faults.specs,
+    return {
         "outcome": outcome,
         "collision": bool(world.collision),
         "impact_speed_kmh": _r(impact, 2),
@@ -124,6 +147,11 @@ def build_report(*, scenario, opts, world, events, timeline, recorder, taps, req
         "false_activation": false_activation,
         "euro_ncap_points": points,
         "euro_ncap_max_points": 1.0 if points is not None else None,
+    }
+
+
+def _brake_fields(events, world, timeline, pwm) -> dict:
+    return {
         "max_request_mode": MODE_NAMES[events.max_mode],
         "brake_request_frames": events.brake_frames,
         "warning_frames": events.warn_frames,
@@ -131,6 +159,15 @@ def build_report(*, scenario, opts, world, events, timeline, recorder, taps, req
         "max_actual_decel_mps2": _r(float(np.max(timeline.arrays()["actual_decel_mps2"]))
                                     if timeline.data["t_s"] else 0.0),
         "max_pwm_duty_pct": _r(max((d for _, d in pwm.trace), default=0.0)),
+    }
+
+
+def _ecu_fields(events, ecu, db) -> dict:
+    """What the ECU said on the bus (and, in-process, its own counters), and the heartbeats."""
+    fault_codes = [str(c) for c in (db.get_message_by_name("VCAS_HEARTBEAT")
+                                    .get_signal_by_name("FAULT_CODE").choices or {}).values()]
+    system_states = ("INIT", "OK", "DEGRADED", "FAULT", "SHUTDOWN")
+    return {
         "ecu_final_state": (ECU_STATE_NAMES[events.ecu_state]
                             if events.ecu_state is not None else None),
         "ecu_internal_final_state": ecu.state if ecu is not None else None,
@@ -145,33 +182,30 @@ def build_report(*, scenario, opts, world, events, timeline, recorder, taps, req
         "heartbeat_system_states_seen": _names(events.hb_system, system_states),
         "heartbeat_flags_seen": dict(sorted(events.hb_flags.items())),
         "heartbeat_cameras_not_ok": events.hb_cams_bad,
-        "gateway_final_fault_code": supervisor.status.fault_code,
-        "gateway_stats": requester.stats,
+    }
+
+
+def _bus_fields(recorder, sent, gw) -> dict:
+    """E2E verdicts of the trace, frames recorded vs sent per sender, the gateway tap's faults."""
+    # every frame on the bus came from one of the senders we count
+    recorded = {f"0x{k:03X}": v for k, v in sorted(recorder.counts.items())}
+    sent_total: dict[int, int] = {}
+    for per_id in sent.values():
+        for aid, n in per_id.items():
+            sent_total[aid] = sent_total.get(aid, 0) + n
+    return {
         "e2e_errors": recorder.e2e.total_errors,
         "e2e_trace": recorder.e2e.summary(),
         "frames_recorded": recorded,
         "frames_sent": {f"0x{k:03X}": v for k, v in sorted(sent_total.items())},
         "frames_sent_by_node": {n: {f"0x{k:03X}": v for k, v in sorted(d.items())}
                                 for n, d in sent.items()},
-        "fault_stats": taps["gateway"].fault_counts() if taps.get("gateway") else {},
-        "frames_held_at_end": taps["gateway"].held if taps.get("gateway") else 0,
+        "fault_stats": gw.fault_counts() if gw else {},
+        "frames_held_at_end": gw.held if gw else 0,
         # when the gateway first *sent* PARTIAL/FULL (the moment "@brake" faults start); with a
         # fault that drops it, the first such frame on the bus comes later
-        "gateway_first_brake_t_s": _r(taps["gateway"].first_brake_s) if taps.get("gateway") else None,
-        "perception_frames": frames_processed,
-        "sensor_detections": camera.sensor.detected,
-        "sensor_dropouts": camera.sensor.dropped,
-        "sim_time_s": _r(t_end_s),
-        "wall_time_s": _r(wall_s),
-        # simulated seconds per second of the closed loop (set-up and report excluded); the CPU
-        # figure is what the loop costs when the machine is shared
-        "realtime_factor": _r(t_end_s / loop_wall_s if loop_wall_s > 0 else None, 2),
-        "realtime_factor_cpu": _r(t_end_s / loop_cpu_s if loop_cpu_s else None, 2),
-        "trace": str(recorder.path),
-        "trace_offset_s": _r(recorder.time_offset_s, 6),  # trace time of the run's t = 0
-        "plot": None,
+        "gateway_first_brake_t_s": _r(gw.first_brake_s) if gw else None,
     }
-    return rep
 
 
 def _brake_confidence(opts) -> float:
@@ -303,7 +337,7 @@ def write_plot(path: str | Path, timeline, rep: dict) -> None:
     ax = axes[2]
     ax.plot(t, d["confidence"], label="collision confidence")
     ax.plot(t, d["pwm_duty_pct"] / 100.0, "--", label="PWM duty / 100")
-    thr = rep.get("policy_brake_confidence") or 0.6
+    thr = getattr(timeline, "plot_brake_confidence", None) or _brake_confidence(None)
     ax.axhline(thr, color="k", ls=":", lw=1, label=f"brake threshold {thr:.0%} (PARTIAL)")
     ax.set_ylim(-0.05, 1.05)
     ax = axes[3]

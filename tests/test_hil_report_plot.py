@@ -52,7 +52,7 @@ def test_after_ecu_silent_the_plot_draws_the_ecu_state_unknown_not_the_last_stat
     import matplotlib.pyplot as plt
 
     rep = silent_run
-    assert rep["plot"] and rep["policy_brake_confidence"] == 0.6
+    assert rep["plot"] and "policy_brake_confidence" not in rep  # report.json fields unchanged
     t = np.round(np.arange(0.0, rep["sim_time_s"], 0.01), 6)
     fig, ax = plt.subplots()
     try:
@@ -69,3 +69,14 @@ def test_after_ecu_silent_the_plot_draws_the_ecu_state_unknown_not_the_last_stat
     assert (np.asarray(unknown)[after] == -1).all()
     assert (np.asarray(known)[before] == 2).all() and all(math.isnan(v) for v in
                                                           np.asarray(unknown)[before])
+
+
+def test_the_plotted_brake_threshold_is_the_policys_own():
+    from types import SimpleNamespace
+
+    from hil.report import _brake_confidence
+    from vcas.config import AppConfig
+
+    assert _brake_confidence(None) == 0.6  # the default: the paper's 60 %
+    app = AppConfig({"policy": {"brake_confidence": 0.7, "full_confidence": 0.9}}, source="t")
+    assert _brake_confidence(SimpleNamespace(app_config=app)) == 0.7

@@ -365,8 +365,8 @@ def run_sweep(name: str, out_dir: Path, *, jobs: int = 2, scorer: str = "ttc",
     todo = [i for i in range(len(jobs_list)) if i not in st.rows]
     # longest runs first keeps every worker busy to the end
     todo.sort(key=lambda i: -jobs_list[i][0].duration_s)
-    # with resume the table keeps every row it had, less the runs about to be made again (their
-    # rows from other settings or code, and errors): a sweep resumed with another --only adds
+    # with resume the table keeps the rows reused and those of runs this sweep does not plan
+    # (another --only); a planned run's other rows (other settings or code, errors) leave it
     planned = {job[8] for job in jobs_list}
     keep = [st.rows[i] for i in sorted(st.rows)] + [r for r in old if r["run"] not in planned]
     table = _open_table(out_dir / "results.jsonl", keep)

@@ -67,8 +67,8 @@ def add_subparser(subparsers) -> argparse.ArgumentParser:
         "sweep", help="run a whole test suite (euro-ncap, robustness) on a process pool or Ray",
         description="Run every run of a suite: euro-ncap (every CCRs, CCRm, CCRb test at every "
                     "overlap and every false-activation case, 126 runs), robustness (the Euro "
-                    "NCAP tests at 100 %% overlap and the false-activation cases x box jitter "
-                    "0/5/10 %% x dropouts 0/10/20 %% x extra latency 0/50/100/150 ms x 2 seeds, "
+                    "NCAP tests at 100 % overlap and the false-activation cases x box jitter "
+                    "0/5/10 % x dropouts 0/10/20 % x extra latency 0/50/100/150 ms x 2 seeds, "
                     "2160 runs) or robustness-mini (24 runs). Rows stream into OUT/results.jsonl "
                     "as runs finish; OUT/summary.json and OUT/summary.png at the end, also after "
                     "Ctrl-C (for the runs that finished).")

@@ -13,7 +13,9 @@
     hil.timeline   what a run saw: bus events and the report.png series
     hil.runner     one closed-loop run: builds the nodes and runs them on the clock
     hil.report     report.json / report.png, Euro NCAP points
-    hil.sweep      `vcas hil sweep euro-ncap`
+    hil.sweep      `vcas hil sweep euro-ncap|robustness`: suites, results.jsonl, resume, totals
+    hil.sweep_engines  where a sweep's runs execute: this process, a process pool, or Ray
+    hil.sweep_plots    summary.png: Euro NCAP impact-speed and robustness noise-cell heat maps
 
 May import everything (vcas, actuation, firmware_sim, dbc); nothing imports hil.
 """

@@ -96,7 +96,7 @@ def test_inspect_json_document(capsys, faulty_log):
     assert rc == 1
     doc = json.loads(out)  # exactly one JSON document on stdout
     jsonschema.validate(doc, INSPECT_SCHEMA)
-    assert doc["schema"] == "vcas.trace.inspect/1" and doc["violation_count"] == 1
+    assert doc["schema"] == "vcas.trace.inspect/2" and doc["violation_count"] == 1
     assert doc["violations"]["e2e_crc"] == 1 and doc["unknown"]["frames"] == 1
     status = next(m for m in doc["messages"] if m["name"] == "BRAKE_ECU_STATUS")
     assert status["e2e"]["crc_errors"] == 1 and status["e2e"]["examples"][0]["kind"] == "crc"
@@ -413,6 +413,7 @@ def test_convert_to_gzip_and_inspect_it_directly(capsys, tmp_path, clean_log, su
         doc = json.loads(out)
         for m in doc["messages"]:
             del m["channel"]  # TRC numbers channels, CSV has none
+            del m["timing"]["largest_gap"]["line"]  # ASC, TRC, CSV have header lines
         docs.append({k: doc[k] for k in ("frames", "messages", "violations", "violation_count")})
     assert docs[0] == docs[1]
     assert docs[0]["frames"] == docs[1]["frames"] and docs[1]["violation_count"] == 0

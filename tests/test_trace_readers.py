@@ -336,7 +336,7 @@ def test_mf4_without_asammdf_is_one_line(tmp_path, frames, monkeypatch):
     else:
         (tmp_path / "t.mf4").write_bytes(b"MDF     4.10    " + bytes(64))
     monkeypatch.setitem(sys.modules, "asammdf", None)  # import asammdf -> ImportError
-    with pytest.raises(TraceError, match=r"reading MF4 needs the asammdf package.*vcas\[mf4\]"):
+    with pytest.raises(TraceError, match=r"reading MF4 needs the asammdf package: pip install -e '\.\[mf4\]'.*make mf4-venv"):
         list(open_trace(tmp_path / "t.mf4"))
     with pytest.raises(TraceError, match=r"writing MF4 needs the asammdf package"):
         write_frames(tmp_path / "u.mf4", frames)

@@ -1,5 +1,8 @@
 """The DBC side of the trace tools: one or several DBC files merged into a frame lookup.
 
+Besides DBC, ``.arxml`` (AUTOSAR), ``.kcd`` and ``.sym`` files load through cantools (by
+suffix); everything downstream sees cantools messages either way.
+
 Our own ``dbc/vcas.dbc`` (and any DBC that defines one of our messages, e.g. a modified copy)
 is loaded with the contract check of :func:`dbc.load_database`: a copy that breaks the
 contract is refused with one line. Any other DBC is a *foreign* DBC and loaded with
@@ -69,6 +72,19 @@ class DbcSet:
             return None
         return self.by_key.get(ident) or self.by_key.get(ident | EXT_FLAG)
 
+    def source_of_key(self, key: int) -> str | None:
+        """The path of the DBC that defines frame key ``key`` (None for an unknown id)."""
+        msg = self.by_key.get(key)
+        return None if msg is None else self.source.get(msg.name)
+
+    def baudrates(self) -> dict:
+        """Path -> the bitrate the file declares (DBC attribute ``Baudrate``, a KCD/ARXML bus
+        baudrate), or None; in --dbc order."""
+        out = {}
+        for p, db in zip(self.paths, self.databases):
+            out[str(p)] = database_bitrate(db)
+        return out
+
     def message_names(self) -> list[str]:
         return [m.name for db in self.databases for m in db.messages]
 
@@ -80,6 +96,39 @@ class DbcSet:
             if msg is None or not set(signals) <= {s.name for s in msg.signals}:
                 return False
         return True
+
+
+def database_bitrate(db) -> int | None:
+    """The bitrate a database declares: the DBC attribute ``Baudrate``, else the first bus
+    with a baudrate (KCD, ARXML), else None."""
+    attrs = getattr(getattr(db, "dbc", None), "attributes", None) or {}
+    attr = attrs.get("Baudrate")
+    try:
+        if attr is not None and int(attr.value) > 0:
+            return int(attr.value)
+    except (TypeError, ValueError):
+        pass
+    for bus in getattr(db, "buses", None) or ():
+        if getattr(bus, "baudrate", None):
+            return int(bus.baudrate)
+    return None
+
+
+#: description formats read through cantools besides DBC, by suffix
+OTHER_FORMATS = {".arxml": "arxml", ".kcd": "kcd", ".sym": "sym"}
+
+
+def _load_other(p: Path, fmt: str):
+    import cantools
+
+    if not p.is_file():
+        raise TraceError(f"{p}: no such file")
+    try:
+        return cantools.database.load_file(str(p), database_format=fmt, strict=True)
+    except Exception as exc:  # cantools raises several types; the user needs one line
+        text = " ".join(str(exc).split()) or type(exc).__name__
+        text = "".join(ch if ch.isprintable() else "?" for ch in text)
+        raise TraceError(f"{p}: cannot load {fmt.upper()}: {text[:300]}") from None
 
 
 def _is_ours(path: Path, db) -> bool:
@@ -95,6 +144,15 @@ def _is_ours(path: Path, db) -> bool:
 def load_one(path: str | os.PathLike):
     """Load one DBC: contract-checked if it is ours (or defines our messages), plain otherwise."""
     p = Path(path)
+    fmt = OTHER_FORMATS.get(p.suffix.lower())
+    if fmt is not None:
+        db = _load_other(p, fmt)
+        if _is_ours(p, db):
+            try:
+                dbc_contract.validate_contract(db, source=str(p))
+            except ContractError as exc:
+                raise TraceError(str(exc).splitlines()[0]) from None
+        return db
     try:
         db = dbc_contract.load_database(p, validate=False)
         if _is_ours(p, db):

@@ -59,12 +59,14 @@ Per message the DBC knows (``GenMsgCycleTime`` = T, when it has one):
 """
 from __future__ import annotations
 
+import math
 import os
 from dataclasses import dataclass, field
 
 from dbc import REQUIRED_SIGNALS
 from dbc import e2e as e2e_mod
 
+from .busload import LoadMeter, frame_bits
 from .codec import E2EChecker, SignalExtractor
 from .dbcs import EXT_FLAG, VCAS_TIMELINE, DbcSet, load_dbcs
 from .readers import TraceReader, open_trace
@@ -73,7 +75,14 @@ from .timeline import BrakeTimeline
 
 __all__ = ["SCHEMA_ID", "InspectConfig", "TraceReport", "inspect_trace"]
 
-SCHEMA_ID = "vcas.trace.inspect/1"
+SCHEMA_ID = "vcas.trace.inspect/2"
+
+#: the cycle times a cycle is guessed from for ids without one in a DBC (ms)
+NOMINAL_CYCLES_MS = (1, 2, 5, 10, 20, 50, 100, 200, 500, 1000)
+#: distinct payloads remembered per id (with their bit count); more and ``distinct_capped``
+MAX_PAYLOADS = 4096
+#: the bitrate assumed for a channel when neither --bitrate nor a DBC gives one
+DEFAULT_BITRATE_BPS = 500_000
 
 
 @dataclass(frozen=True, slots=True)
@@ -89,6 +98,9 @@ class InspectConfig:
     max_examples: int = 5  # examples kept per message and kind
     max_timeline_events: int = 1000
     max_unknown_ids: int = 4096  # distinct unknown ids tracked one by one; more are pooled
+    # bit/s per channel name (None: every channel without its own entry); unset: the DBC's
+    # Baudrate, else DEFAULT_BITRATE_BPS (then a warning)
+    bitrates: tuple = ()
 
     def __post_init__(self) -> None:
         if not self.gap_cycles > 1:
@@ -103,6 +115,9 @@ class InspectConfig:
             raise ValueError("max_delta_counter must lie in 1..14")
         if self.max_examples < 0 or self.max_timeline_events < 0 or self.max_unknown_ids < 1:
             raise ValueError("caps must be >= 0 (max_unknown_ids >= 1)")
+        for _ch, bps in self.bitrates:
+            if not 10_000 <= bps <= 8_000_000:
+                raise ValueError(f"bitrate must lie in 10000..8000000 bit/s, got {bps}")
 
 
 def _ms(x: float | None) -> float | None:
@@ -113,29 +128,132 @@ def _hex(aid: int, ext: bool) -> str:
     return f"0x{aid:08X}" if ext else f"0x{aid:03X}"
 
 
-class _Stream:
+def guess_cycle_ms(median_ms: float | None) -> float | None:
+    """The nominal cycle nearest the median period, by ratio (log scale): 14 ms -> 10 ms,
+    16 ms -> 20 ms, 7 ms -> 5 ms; None without intervals."""
+    if median_ms is None or median_ms <= 0:
+        return None
+    return min(NOMINAL_CYCLES_MS, key=lambda c: abs(math.log(median_ms / c)))
+
+
+def resolve_bitrate(dbcs: DbcSet, bitrates, channel, keys) -> tuple[int, str]:
+    """(bit/s, where from) for one channel: ``--bitrate CHANNEL=BPS``, else ``--bitrate BPS``,
+    else the Baudrate of the first DBC (in --dbc order) that defines an id seen on the channel
+    (frame keys ``keys``), else of any DBC, else DEFAULT_BITRATE_BPS ("assumed")."""
+    for ch, bps in bitrates:
+        if ch is not None and ch == channel:
+            return bps, "option"
+    for ch, bps in bitrates:
+        if ch is None:
+            return bps, "option"
+    by_path = dbcs.baudrates()
+    for path, bps in by_path.items():
+        if bps and any(dbcs.source_of_key(k) == path for k in keys):
+            return bps, "dbc"
+    for bps in by_path.values():
+        if bps:
+            return bps, "dbc"
+    return DEFAULT_BITRATE_BPS, "assumed"
+
+
+class _Base:
+    """Timing and payload state every (channel, id) keeps, known to a DBC or not."""
+
+    __slots__ = ("channel", "count", "first_ts", "first_line", "last_ts", "max_dt", "max_dt_end",
+                 "max_dt_line", "stats", "backwards", "payloads", "dlcs", "first_payload",
+                 "first_len", "changed", "capped", "meter", "aid", "ext")
+
+    def _init_base(self, channel, aid, ext, meter) -> None:
+        self.channel, self.aid, self.ext, self.meter = channel, aid, ext, meter
+        self.count = 0
+        self.first_ts = self.last_ts = None
+        self.first_line = None
+        self.max_dt = None
+        self.max_dt_end = self.max_dt_line = None
+        self.stats = IntervalStats()
+        self.backwards = 0
+        self.payloads: dict = {}  # payload -> bits on the wire
+        self.dlcs: set = set()
+        self.first_payload = None
+        self.first_len = 0
+        self.changed = 0
+        self.capped = False
+
+    def new_payload(self, data: bytes, fd: bool) -> int:
+        """A payload not seen before (the slow path): its bits on the wire, DLC, changed bytes."""
+        bits = frame_bits(self.aid, self.ext, data, fd=fd)
+        n = len(data)
+        self.dlcs.add(n)
+        v = int.from_bytes(data, "little")
+        if self.first_payload is None:
+            self.first_payload, self.first_len = v, n
+        else:
+            self.changed |= v ^ self.first_payload
+            if n != self.first_len:  # bytes present in one payload and not in another
+                lo, hi = min(n, self.first_len), max(n, self.first_len)
+                self.changed |= ((1 << 8 * (hi - lo)) - 1) << 8 * lo
+        pl = self.payloads
+        if len(pl) >= MAX_PAYLOADS:
+            # remembered payloads only speed up the bit count: start again, count stays capped
+            pl.clear()
+            self.capped = True
+        pl[data] = bits
+        return bits
+
+    def timing(self, stats: IntervalStats, cycle_ms: float | None, gap_cycles: float,
+               dbc_gaps: int | None) -> dict:
+        mean = stats.mean
+        p5, p50, p95, p99 = stats.quantiles((0.05, 0.5, 0.95, 0.99))
+        source = "dbc" if cycle_ms else None
+        nominal = cycle_ms
+        if not nominal:
+            nominal = guess_cycle_ms(None if p50 is None else p50 * 1000.0)
+            source = "guessed" if nominal else None
+        if dbc_gaps is not None:
+            gaps = dbc_gaps
+        elif nominal:
+            gaps = stats.count_above((gap_cycles + 0.5) * nominal / 1000.0)
+        else:
+            gaps = None
+        largest = None
+        if self.max_dt is not None:
+            largest = {"duration_ms": _ms(self.max_dt), "start_s": round(self.max_dt_end - self.max_dt, 6),
+                       "end_s": self.max_dt_end, "line": self.max_dt_line}
+        return {"intervals": stats.count, "mean_ms": _ms(mean), "median_ms": _ms(p50),
+                "p5_ms": _ms(p5), "p95_ms": _ms(p95), "p99_ms": _ms(p99),
+                "min_ms": _ms(stats.min) if stats.count else None, "max_ms": _ms(self.max_dt),
+                "largest_gap": largest, "nominal_cycle_ms": nominal, "nominal_from": source,
+                "gap_threshold_ms": _ms((gap_cycles + 0.5) * nominal / 1000.0) if nominal else None,
+                "gaps": gaps, "timestamps_backwards": self.backwards}
+
+    def payload_report(self) -> dict:
+        n = max(self.dlcs) if self.dlcs else 0
+        changing = [i for i in range(n) if (self.changed >> 8 * i) & 0xFF]
+        return {"dlc_values": sorted(self.dlcs),
+                "distinct": MAX_PAYLOADS if self.capped else len(self.payloads),
+                "distinct_capped": self.capped,
+                "changing_bytes": changing,
+                "changing_bytes_mask": sum(1 << i for i in changing)}
+
+
+class _Stream(_Base):
     """State of one (channel, id) the DBC knows."""
 
-    __slots__ = ("channel", "msg", "source", "cfg", "cycle_s", "gap_s", "length", "count",
-                 "first_ts", "first_line", "last_ts", "max_dt", "stats", "backwards", "gaps",
+    __slots__ = ("msg", "source", "cfg", "cycle_s", "gap_s", "length", "gaps", "gap_stats",
                  "gap_examples", "dlc_count", "dlc_examples", "e2e", "e2e_checked", "crc_errors",
                  "repeated", "wrong_sequence", "lost", "interleaved", "e2e_examples", "ref_counter",
                  "prev_ts", "c1", "c2", "bad", "sink", "extract")
 
     def __init__(self, channel, msg, source, cfg: InspectConfig, e2e_checker, sink=None,
-                 extract=None) -> None:
-        self.channel, self.msg, self.source, self.cfg = channel, msg, source, cfg
+                 extract=None, meter=None) -> None:
+        self._init_base(channel, msg.frame_id, msg.is_extended_frame, meter)
+        self.msg, self.source, self.cfg = msg, source, cfg
+        self.gap_stats = IntervalStats()
         self.cycle_s = msg.cycle_time / 1000.0 if msg.cycle_time else None
         # judged half a cycle above N*T so that timestamp jitter cannot decide: with N = 3 a gap
         # means at least 3 consecutive frames missing (an interval of about 4 T or more)
         self.gap_s = self.cycle_s * (cfg.gap_cycles + 0.5) if self.cycle_s else None
         self.length = msg.length
-        self.count = 0
-        self.first_ts = self.last_ts = None
-        self.first_line = None  # line of the first timestamped frame (for a gap from the start)
-        self.max_dt = None
-        self.stats = IntervalStats()
-        self.backwards = 0
         self.gaps = 0
         self.gap_examples: list[dict] = []
         self.dlc_count = 0
@@ -161,9 +279,10 @@ class _Stream:
                     self.backwards += 1
                 else:
                     if self.max_dt is None or dt > self.max_dt:
-                        self.max_dt = dt
+                        self.max_dt, self.max_dt_end, self.max_dt_line = dt, ts, line
                     gap = self.gap_s
                     if gap is not None and dt > gap:
+                        self.gap_stats.add(dt)
                         self._gap(last, ts, line)
                     else:
                         self.stats.add(dt)
@@ -286,6 +405,9 @@ class _Stream:
                    "second_sender_suspected": self.interleaved > 0,
                    "examples": self.e2e_examples}
         dlc = {"expected": self.length, "mismatches": self.dlc_count, "examples": self.dlc_examples}
+        dbc_cycle = self.msg.cycle_time or None
+        timing = self.timing(st.merged(self.gap_stats), dbc_cycle, cfg.gap_cycles,
+                             self.gap_stats.count if dbc_cycle else None)
         n_viol = (len(violations) + self.gaps + self.dlc_count
                   + (self.crc_errors + self.repeated + self.wrong_sequence if e2e else 0))
         m = self.msg
@@ -293,7 +415,8 @@ class _Stream:
             channel=self.channel, id=m.frame_id, id_hex=_hex(m.frame_id, m.is_extended_frame),
             extended=m.is_extended_frame, name=m.name, dbc=self.source, count=self.count,
             expected_cycle_ms=m.cycle_time or None, first_s=self.first_ts, last_s=self.last_ts,
-            cycle=cycle, gaps=gaps, e2e=e2e, dlc=dlc, violation_count=n_viol)
+            cycle=cycle, gaps=gaps, e2e=e2e, dlc=dlc, timing=timing,
+            payload=self.payload_report(), violation_count=n_viol)
 
 
 def _circ16(a: int, b: int) -> int:
@@ -301,13 +424,13 @@ def _circ16(a: int, b: int) -> int:
     return min(d, 16 - d)
 
 
-class _Unknown:
-    __slots__ = ("channel", "aid", "ext", "count", "first_ts", "last_ts", "line")
+class _Unknown(_Base):
+    """An id no DBC defines: timing and payloads only."""
 
-    def __init__(self, channel, aid, ext) -> None:
-        self.channel, self.aid, self.ext = channel, aid, ext
-        self.count = 0
-        self.first_ts = self.last_ts = None
+    __slots__ = ("line",)
+
+    def __init__(self, channel, aid, ext, meter=None) -> None:
+        self._init_base(channel, aid, ext, meter)
         self.line = None
 
     def feed(self, ts, data, line) -> None:
@@ -315,12 +438,46 @@ class _Unknown:
         if self.line is None:
             self.line = line
         if ts is not None:
-            if self.first_ts is None:
+            last = self.last_ts
+            if last is None:
                 self.first_ts = ts
+            else:
+                dt = ts - last
+                if dt < 0:
+                    self.backwards += 1
+                else:
+                    if self.max_dt is None or dt > self.max_dt:
+                        self.max_dt, self.max_dt_end, self.max_dt_line = dt, ts, line
+                    self.stats.add(dt)
             self.last_ts = ts
 
     def close(self, trace_start, trace_end) -> None:
         pass
+
+
+class _Pooled:
+    """An unknown id beyond ``max_unknown_ids``: counted in the pool, its bits on its own
+    channel."""
+
+    __slots__ = ("own", "pool", "payloads", "meter")
+
+    def __init__(self, own: _Unknown, pool: _Unknown) -> None:
+        self.own, self.pool = own, pool
+        self.payloads = own.payloads
+        self.meter = own.meter
+
+    def new_payload(self, data, fd):
+        bits = self.own.new_payload(data, fd)
+        if len(self.payloads) > 64:
+            self.payloads.clear()
+        return bits
+
+    def feed(self, ts, data, line) -> None:
+        self.pool.feed(ts, data, line)
+
+    @property
+    def count(self) -> int:
+        return 0
 
 
 @dataclass(frozen=True, slots=True)
@@ -339,6 +496,8 @@ class MessageReport:
     gaps: dict | None
     e2e: dict | None
     dlc: dict
+    timing: dict
+    payload: dict
     violation_count: int
 
     def to_dict(self) -> dict:
@@ -371,6 +530,7 @@ class TraceReport:
     violations: dict
     warnings: tuple[str, ...] = ()
     config: dict = field(default_factory=dict)
+    bus_load: tuple[dict, ...] = ()
 
     @property
     def violation_count(self) -> int:
@@ -404,6 +564,7 @@ class TraceReport:
             "unknown": {"frames": self.unknown_frames, "ids": list(self.unknown_ids),
                         "pooled_frames": self.unknown_pooled_frames},
             "timeline": self.timeline,
+            "bus_load": [dict(b) for b in self.bus_load],
             "violations": dict(self.violations),
             "violation_count": self.violation_count,
             "warnings": list(self.warnings),
@@ -418,7 +579,9 @@ class Inspector:
         self.cfg = config
         self.streams: dict = {}
         self.unknown: dict = {}
-        self.pool = _Unknown(None, -1, False)
+        self.meters: dict = {}  # channel -> LoadMeter
+        self.remote_bits: dict = {}
+        self.pool = _Unknown(None, -1, False, self._meter(None))
         self.error_frames = 0
         self.remote_frames = 0
         self.start = self.end = None
@@ -447,17 +610,26 @@ class Inspector:
                 self._e2e_cache[msg.name] = None
         return self._e2e_cache[msg.name]
 
+    def _meter(self, channel) -> LoadMeter:
+        m = self.meters.get(channel)
+        if m is None:
+            m = self.meters[channel] = LoadMeter()
+        return m
+
     def _new_stream(self, key, channel, aid, ext):
         msg = self.dbcs.lookup(aid, ext)
+        meter = self._meter(channel)
         if msg is not None:
             sink, extract = self._sinks.get(msg.name, (None, None))
             s = _Stream(channel, msg, self.dbcs.source.get(msg.name, ""), self.cfg,
-                        self._checker(msg), sink, extract)
+                        self._checker(msg), sink, extract, meter)
         elif len(self.unknown) < self.cfg.max_unknown_ids:
-            s = _Unknown(channel, aid, ext)
+            s = _Unknown(channel, aid, ext, meter)
             self.unknown[key] = s
         else:
-            s = self.pool
+            s = _Unknown(channel, aid, ext, meter)  # its own bits, the pool's counts
+            s.payloads = {}
+            s = _Pooled(s, self.pool)
         self.streams[key] = s
         return s
 
@@ -467,25 +639,105 @@ class Inspector:
         start = end = None
         err_frames = rtr_frames = 0
         for fr in reader:
-            ts, aid, ext, data, ch, line, _dlc, rtr, err, _fd, _text = fr
+            ts, aid, ext, data, ch, line, dlc, rtr, err, fd, _text = fr
             if err:
                 err_frames += 1
                 continue
             if rtr:
                 rtr_frames += 1
+                self._remote(ts, aid, ext, ch, dlc)
                 continue
             key = (ch, aid | EXT_FLAG if ext else aid)
             s = get(key)
             if s is None:
                 s = self._new_stream(key, ch, aid, ext)
-            s.feed(ts, data, line)
+            bits = s.payloads.get(data)
+            if bits is None:
+                bits = s.new_payload(data, fd)
+            m = s.meter
             if ts is not None:
+                w = int(ts * 100.0)  # the 10 ms bus-load window (busload.LoadMeter)
+                if w == m.cur:
+                    m.cur_bits += bits
+                else:
+                    m.roll(w, bits)
                 if start is None or ts < start:
                     start = ts
                 if end is None or ts > end:
                     end = ts
+            else:
+                m.untimed_bits += bits
+            s.feed(ts, data, line)
         self.start, self.end = start, end
         self.error_frames, self.remote_frames = err_frames, rtr_frames
+
+    def feed_one(self, fr) -> tuple[object, int]:
+        """One frame, outside :meth:`run`'s inlined loop (the live monitor): -> (its stream or
+        None for error/remote frames, its bits on the wire)."""
+        ts, aid, ext, data, ch, line, dlc, rtr, err, fd, _text = fr
+        if ts is not None:
+            if self.start is None or ts < self.start:
+                self.start = ts
+            if self.end is None or ts > self.end:
+                self.end = ts
+        if err:
+            self.error_frames += 1
+            return None, 0
+        if rtr:
+            self.remote_frames += 1
+            self._remote(ts, aid, ext, ch, dlc)
+            return None, frame_bits(aid, ext, b"", remote=True, dlc=dlc)
+        key = (ch, aid | EXT_FLAG if ext else aid)
+        s = self.streams.get(key)
+        if s is None:
+            s = self._new_stream(key, ch, aid, ext)
+        bits = s.payloads.get(data)
+        if bits is None:
+            bits = s.new_payload(data, fd)
+        m = s.meter
+        if ts is not None:
+            w = int(ts * 100.0)
+            if w == m.cur:
+                m.cur_bits += bits
+            else:
+                m.roll(w, bits)
+        else:
+            m.untimed_bits += bits
+        s.feed(ts, data, line)
+        return s, bits
+
+    def _remote(self, ts, aid, ext, ch, dlc) -> None:
+        m = self._meter(ch)
+        bits = frame_bits(aid, ext, b"", remote=True, dlc=dlc)
+        if ts is None:
+            m.untimed_bits += bits
+            m.frames += 1
+        else:
+            m.add(ts, bits)  # counts the frame in m.frames: remote frames have no stream
+
+    def _bitrate(self, channel, ids) -> tuple[int, str]:
+        return resolve_bitrate(self.dbcs, self.cfg.bitrates, channel, ids)
+
+    def _bus_load(self, streams) -> tuple[tuple[dict, ...], list[str]]:
+        out, warnings = [], []
+        ids_by_ch: dict = {}
+        frames_by_ch: dict = {}
+        for (ch, key), st in streams.items():
+            ids_by_ch.setdefault(ch, set()).add(key)
+            frames_by_ch[ch] = frames_by_ch.get(ch, 0) + st.count
+        for ch in sorted(self.meters, key=str):
+            m = self.meters[ch]
+            if ch is None and not m.bits and not m.untimed_bits and not m.frames:
+                continue
+            m.finish()
+            bps, source = self._bitrate(ch, ids_by_ch.get(ch, ()))
+            if source == "assumed":
+                warnings.append(f"bus load of channel {ch}: no --bitrate and no Baudrate in the "
+                                f"DBC: {bps} bit/s assumed")
+            d = {"channel": ch, "bitrate_bps": bps, "bitrate_from": source,
+                 "frames": frames_by_ch.get(ch, 0) + m.frames, **m.summary(bps)}
+            out.append(d)
+        return tuple(out), warnings
 
     def report(self, reader: TraceReader) -> TraceReport:
         cfg = self.cfg
@@ -501,7 +753,9 @@ class Inspector:
         unknown = sorted(self.unknown.values(), key=lambda u: (str(u.channel), u.ext, u.aid))
         unknown_ids = tuple({"channel": u.channel, "id": u.aid, "id_hex": _hex(u.aid, u.ext),
                              "extended": u.ext, "count": u.count, "first_s": u.first_ts,
-                             "last_s": u.last_ts, "first_line": u.line} for u in unknown)
+                             "last_s": u.last_ts, "first_line": u.line,
+                             "timing": u.timing(u.stats, None, cfg.gap_cycles, None),
+                             "payload": u.payload_report()} for u in unknown)
         unknown_frames = sum(u.count for u in unknown) + self.pool.count
         timeline = None
         if self.timeline is not None and reader.has_timestamps:
@@ -519,7 +773,8 @@ class Inspector:
             "corrupt_lines": reader.corrupt,
             "unknown_ids": (len(unknown) + (1 if self.pool.count else 0)) if cfg.strict_unknown else 0,
         }
-        warnings = list(self.warnings)
+        bus_load, load_warnings = self._bus_load(self.streams)
+        warnings = list(self.warnings) + load_warnings
         if not reader.has_timestamps:
             warnings.append("the log has no timestamps (candump without -t): cycle times, gaps "
                             "and the brake timeline cannot be checked")
@@ -541,7 +796,8 @@ class Inspector:
                     "p99_limit_cycles": cfg.p99_limit_cycles, "decel_fraction": cfg.decel_fraction,
                     "tail_gaps": cfg.tail_gaps, "head_gaps": cfg.head_gaps,
                     "max_delta_counter": cfg.max_delta_counter,
-                    "strict_unknown": cfg.strict_unknown})
+                    "strict_unknown": cfg.strict_unknown},
+            bus_load=bus_load)
 
     def _missing(self, seen: set) -> tuple[dict, ...]:
         """The contract messages (``dbc.REQUIRED_SIGNALS``) the DBCs define and the trace lacks,

@@ -7,7 +7,10 @@ Signals with a value table are drawn as steps with the value names on the axis. 
 wrong DLC or (for E2E messages) a wrong CRC are not plotted; they are counted in the result.
 The x axis is seconds from the first frame of the log.
 
-Only the plotted samples are kept in memory (16 bytes per sample and signal).
+Only the plotted samples are kept in memory (16 bytes per sample and signal). ``--bus-load``
+adds a panel with the load of each channel (:mod:`vcas.tracetool.busload`: 10 ms windows as a
+thin line, 100 ms and 1 s windows as steps, the mean dotted; 8 bytes per 10 ms window); alone,
+without ``--signal``, it needs no DBC messages at all.
 """
 from __future__ import annotations
 
@@ -19,6 +22,7 @@ from typing import Sequence
 
 from dbc import e2e as e2e_mod
 
+from .busload import LoadMeter, frame_bits
 from .codec import E2EChecker, SignalExtractor
 from .dbcs import DbcSet, frame_key
 from .errors import TraceError
@@ -42,6 +46,7 @@ class PlotResult:
     frames_read: int = 0
     frames_skipped: int = 0  # wrong DLC or CRC
     corrupt_summary: str = ""
+    bus_load: dict = field(default_factory=dict)  # channel -> {bitrate_bps, bitrate_from, mean_pct, windows}
 
 
 def parse_panels(dbcs: DbcSet, specs: Sequence[str] | None) -> list[list[tuple]]:
@@ -74,8 +79,9 @@ def parse_panels(dbcs: DbcSet, specs: Sequence[str] | None) -> list[list[tuple]]
 
 
 def plot_trace(path: str | os.PathLike, dbcs: DbcSet, out: str | os.PathLike,
-               signals: Sequence[str] | None = None, *, title: str | None = None) -> PlotResult:
-    panels = parse_panels(dbcs, signals)
+               signals: Sequence[str] | None = None, *, title: str | None = None,
+               bus_load: bool = False, bitrates: tuple = ()) -> PlotResult:
+    panels = [] if (bus_load and not signals) else parse_panels(dbcs, signals)
     out_p = Path(out)
     if not out_p.parent.is_dir():
         raise TraceError(f"{out_p}: directory {out_p.parent} does not exist")
@@ -98,12 +104,31 @@ def plot_trace(path: str | os.PathLike, dbcs: DbcSet, out: str | os.PathLike,
 
     t0 = None
     skipped = 0
+    meters: dict = {}  # channel -> LoadMeter (with --bus-load)
+    keys_by_ch: dict = {}
+    bits_cache: dict = {}
     for fr in reader:
         if fr.timestamp_s is None:
             raise TraceError(f"{reader.path}: the log has no timestamps (candump without -t): "
                              f"nothing to plot over")
         if t0 is None:
             t0 = fr.timestamp_s
+        if bus_load and not fr.is_error_frame:
+            m = meters.get(fr.channel)
+            if m is None:
+                m = meters[fr.channel] = LoadMeter(keep_series=True)
+                keys_by_ch[fr.channel] = set()
+            key = frame_key(fr.arbitration_id, fr.is_extended_id)
+            keys_by_ch[fr.channel].add(key)
+            ck = (key, fr.data, fr.is_remote_frame, fr.dlc)
+            bits = bits_cache.get(ck)
+            if bits is None:
+                bits = frame_bits(fr.arbitration_id, fr.is_extended_id, fr.data,
+                                  remote=fr.is_remote_frame, dlc=fr.dlc, fd=fr.is_fd)
+                if len(bits_cache) > 65536:
+                    bits_cache.clear()
+                bits_cache[ck] = bits
+            m.add(fr.timestamp_s, bits)
         if fr.is_error_frame or fr.is_remote_frame:
             continue
         entry = wanted.get(frame_key(fr.arbitration_id, fr.is_extended_id))
@@ -120,10 +145,16 @@ def plot_trace(path: str | os.PathLike, dbcs: DbcSet, out: str | os.PathLike,
     from matplotlib.backends.backend_agg import FigureCanvasAgg
     from matplotlib.figure import Figure
 
-    fig = Figure(figsize=(11, 2.3 * len(panels) + 0.8), layout="constrained")
+    n_axes = len(panels) + (1 if bus_load else 0)
+    fig = Figure(figsize=(11, 2.3 * n_axes + 0.8), layout="constrained")
     FigureCanvasAgg(fig)
-    axes = fig.subplots(len(panels), 1, sharex=True, squeeze=False)[:, 0]
+    axes = fig.subplots(n_axes, 1, sharex=True, squeeze=False)[:, 0]
     samples: dict[str, int] = {}
+    loads: dict = {}
+    if bus_load:
+        loads = _draw_bus_load(axes[-1], meters, keys_by_ch, dbcs, bitrates, t0)
+        for ch, d in loads.items():
+            samples[f"bus load {ch}"] = d["windows"]
     for ax, panel in zip(axes, panels):
         units = []
         for msg, sig in panel:
@@ -151,5 +182,44 @@ def plot_trace(path: str | os.PathLike, dbcs: DbcSet, out: str | os.PathLike,
         fig.savefig(out_p, dpi=100)
     except (ValueError, OSError) as exc:
         raise TraceError(f"{out_p}: cannot save the plot: {str(exc).splitlines()[0]}") from None
-    return PlotResult(str(out_p), tuple(tuple(f"{m.name}.{s.name}" for m, s in p) for p in panels),
-                      samples, reader.frames, skipped, reader.summary())
+    return PlotResult(str(out_p), tuple(tuple(f"{m.name}.{s.name}" for m, s in p) for p in panels)
+                      + ((("bus load",),) if bus_load else ()),
+                      samples, reader.frames, skipped, reader.summary(), loads)
+
+
+def _draw_bus_load(ax, meters, keys_by_ch, dbcs, bitrates, t0) -> dict:
+    """Bus load per channel in percent: 10 ms windows thin, 100 ms and 1 s windows as steps."""
+    from .inspector import resolve_bitrate
+
+    out = {}
+    for ch in sorted(meters, key=str):
+        m = meters[ch]
+        m.finish()
+        bps, source = resolve_bitrate(dbcs, bitrates, ch, keys_by_ch.get(ch, ()))
+        series = list(m.series)
+        if not series:
+            continue
+        start = m.first_w * 0.01 - t0
+        pct = [100.0 * b / (0.01 * bps) for b in series]
+        ts = [start + 0.01 * i for i in range(len(pct))]
+        ax.plot(ts, pct, linewidth=0.5, alpha=0.5, label=f"{ch} 10 ms")
+        for size, name in ((10, "100 ms"), (100, "1 s")):
+            off = m.first_w % size  # windows aligned to the log's clock, as in inspect
+            agg, tt = [], []
+            i = 0
+            while i < len(series):
+                j = i + (size - off if i == 0 else size)
+                chunk = series[i:j]
+                agg.append(100.0 * sum(chunk) / (0.01 * size * bps))
+                tt.append(start + 0.01 * i)
+                i = j
+            ax.step(tt, agg, where="post", linewidth=1.2, label=f"{ch} {name}")
+        s = m.summary(bps)
+        out[ch] = {"bitrate_bps": bps, "bitrate_from": source, "mean_pct": s["mean_pct"],
+                   "windows": len(series)}
+        ax.axhline(s["mean_pct"] or 0.0, color="gray", linestyle=":", linewidth=0.8)
+    ax.set_ylabel("bus load %")
+    ax.set_ylim(bottom=0)
+    ax.grid(True, alpha=0.3)
+    ax.legend(loc="upper left", fontsize="small")
+    return out

@@ -31,6 +31,10 @@ readers are generators that die on the first exception, so after a bad line the 
 restarted on the same file object past its header (its parsed header state is kept). A log in
 which nothing at all is readable, a missing file and an unknown suffix raise
 :class:`~vcas.tracetool.errors.TraceError` (one line).
+
+The path ``-`` reads standard input as a candump log (``-L`` or the default format, sniffed
+from the first frame line), line by line as it arrives: ``candump -L vcan0 | vcas trace decode -``
+decodes a live bus, as ``cantools decode`` does.
 """
 from __future__ import annotations
 
@@ -101,10 +105,12 @@ def asammdf_problem(path: str | os.PathLike, verb: str) -> str | None:
     try:
         import asammdf  # noqa: F401  (python-can imports it at `import can` when installed)
     except ImportError:
-        return f"{path}: {verb} MF4 needs the asammdf package: pip install 'vcas[mf4]'"
+        return (f"{path}: {verb} MF4 needs the asammdf package: pip install -e '.[mf4]' in the "
+                f"repository (or make mf4-venv)")
     return None
 
 
+STDIN_PATH = "-"  # read a candump log from standard input
 CAN_ERR_FLAG = 0x20000000  # SocketCAN: error frames carry this bit in the (29-bit) id
 MAX_CORRUPT_EXAMPLES = 10
 _SNIFF_LINES = 200
@@ -151,6 +157,13 @@ class TraceReader:
         self.corrupt = 0
         self.corrupt_examples: list[CorruptLine] = []
         self.has_timestamps = True
+        self.stdin = str(path) == STDIN_PATH
+        self._peeked: list[str] = []
+        if self.stdin:
+            self.compressed = False
+            self.format = self._sniff_stdin()
+            self._used = False
+            return
         suffix, self.compressed = log_suffix(self.path)
         problem = suffix_error(self.path, sorted(READ_SUFFIXES))
         if problem:
@@ -208,9 +221,12 @@ class TraceReader:
             first = self.corrupt_examples[0]
             raise TraceError(f"{self.path}: nothing readable as {self.format}: {self.corrupt} corrupt "
                              f"line(s), first at line {first.line}: {first.reason}")
-        raise TraceError(f"{self.path}: no CAN frames in the file ({self.format})")
+        where = "on standard input" if self.stdin else "in the file"
+        raise TraceError(f"{self.path}: no CAN frames {where} ({self.format})")
 
     def _open_text(self, report: bool = True):
+        if self.stdin:
+            return _Replay(self._peeked, sys.stdin)
         # errors="replace": binary garbage becomes corrupt lines instead of a UnicodeDecodeError
         if not self.compressed:
             return open(self.path, encoding="utf-8", errors="replace", newline=None)
@@ -218,6 +234,30 @@ class TraceReader:
         return _GzipLines(f, self._bad if report else None)
 
     # -- candump -----------------------------------------------------------------------------
+    def _sniff_stdin(self) -> str:
+        """The candump flavour of standard input, from its first frame line (the lines read to
+        decide are replayed to the reader)."""
+        stream = sys.stdin
+        if stream is None:
+            raise TraceError("-: no standard input to read")
+        for _ in range(_SNIFF_LINES):
+            try:
+                raw = stream.readline()
+            except (OSError, ValueError) as exc:
+                raise TraceError(f"-: cannot read standard input: {exc}") from None
+            if not raw:
+                break
+            self._peeked.append(raw)
+            s = raw.strip()
+            if not s:
+                continue
+            toks = s.split()
+            if s.startswith("(") and len(toks) >= 3 and "#" in toks[2] and toks[0].endswith(")"):
+                return "candump-L"
+            if _parse_default(s) is not None:
+                return "candump"
+        return "candump-L"
+
     def _sniff_candump(self) -> str:
         with self._open_text(report=False) as f:
             for i, raw in enumerate(f):
@@ -510,6 +550,37 @@ def _parse_default(s: str, strict: bool = False):
 
 
 # -- helpers around python-can's text readers ----------------------------------------------------
+class _Replay:
+    """Standard input with the lines read while sniffing put back in front; never closes it.
+    Reads with readline so that a live pipe (candump) yields each line as it arrives."""
+
+    name = "<stdin>"
+
+    def __init__(self, first: list[str], stream) -> None:
+        self._first = list(first)
+        self._stream = stream
+
+    def __iter__(self):
+        return self
+
+    def __next__(self) -> str:
+        if self._first:
+            return self._first.pop(0)
+        line = self._stream.readline()
+        if not line:
+            raise StopIteration
+        return line
+
+    def close(self) -> None:
+        pass
+
+    def __enter__(self):
+        return self
+
+    def __exit__(self, *exc) -> None:
+        pass
+
+
 class _GzipLines:
     """Lines of a gzip text stream that end, instead of raising, where the stream is truncated
     or damaged; ``report(line, reason)`` is told once (the line is the first one not read)."""

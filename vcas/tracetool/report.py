@@ -57,6 +57,89 @@ def _shown_path(path: str) -> str:
     return path if rel.startswith("..") else rel
 
 
+MAX_TIMING_ROWS = 60
+
+
+def _mask(payload: dict) -> str:
+    """Bytes that ever changed: ``x`` per changing byte, ``.`` per constant one (byte 0 first)."""
+    n = max(payload["dlc_values"]) if payload["dlc_values"] else 0
+    ch = set(payload["changing_bytes"])
+    return "".join("x" if i in ch else "." for i in range(n)) or "-"
+
+
+def _timing_table(r: TraceReport, multi_channel: bool) -> list[str]:
+    """Timing and payloads of every id, known or unknown (the "statistics window")."""
+    rows = []
+    items = [(str(m.channel), m.extended, m.id, m.id_hex, m.name, m.count, m.timing, m.payload,
+              m.channel) for m in r.messages]
+    items += [(str(u["channel"]), u["extended"], u["id"], u["id_hex"], "?", u["count"],
+               u["timing"], u["payload"], u["channel"]) for u in r.unknown_ids]
+    items.sort(key=lambda x: x[:3])
+    for _c, _e, _i, id_hex, name, count, t, pl, channel in items[:MAX_TIMING_ROWS]:
+        nominal = "-"
+        if t["nominal_cycle_ms"]:
+            nominal = f"{t['nominal_cycle_ms']:g}" + ("" if t["nominal_from"] == "dbc" else "?")
+        lg = t["largest_gap"]
+        largest = f"{lg['duration_ms']:.1f} @ {_f(_rel(r, lg['start_s']))}" if lg else "-"
+        distinct = f"{pl['distinct']}{'+' if pl['distinct_capped'] else ''}"
+        rows.append(([str(channel)] if multi_channel else []) + [
+            id_hex, name, str(count), nominal, _f(t["mean_ms"]), _f(t["median_ms"]),
+            _f(t["p5_ms"]), _f(t["p95_ms"]), _f(t["p99_ms"]), largest,
+            "-" if t["gaps"] is None else str(t["gaps"]),
+            ",".join(str(d) for d in pl["dlc_values"]) or "-", distinct, _mask(pl)])
+    if not rows:
+        return []
+    head = (["channel"] if multi_channel else []) + [
+        "id", "message", "frames", "cycle", "mean", "median", "p5", "p95", "p99",
+        "largest gap @ s", "gaps", "dlc", "payloads", "changing bytes"]
+    right = {"frames", "cycle", "mean", "median", "p5", "p95", "p99", "gaps", "payloads"}
+    widths = [max(len(h), *(len(row[i]) for row in rows)) for i, h in enumerate(head)]
+
+    def fmt(cells):
+        return "  ".join(c.rjust(w) if h in right else c.ljust(w)
+                         for c, w, h in zip(cells, widths, head)).rstrip()
+
+    out = ["", "timing per id (ms; cycle from the DBC, or ? = guessed from the median; "
+           "gaps = intervals over (gap cycles + 0.5) x cycle; changing bytes: x changes, "
+           ". constant, byte 0 first)", fmt(head)]
+    out.extend(fmt(row) for row in rows)
+    if len(items) > MAX_TIMING_ROWS:
+        out.append(f"  ... {len(items) - MAX_TIMING_ROWS} more id(s) (all in --json)")
+    return out
+
+
+def _bus_load_table(r: TraceReport) -> list[str]:
+    if not r.bus_load:
+        return []
+    out = ["", "bus load (bits per frame with their stuff bits; peak = fullest aligned window, at s)"]
+    head = ["channel", "bitrate", "frames", "mean", "peak 10 ms", "peak 100 ms", "peak 1 s"]
+    rows = []
+    for b in r.bus_load:
+        src = {"option": "--bitrate", "dbc": "DBC", "assumed": "assumed"}[b["bitrate_from"]]
+        cells = [str(b["channel"]), f"{b['bitrate_bps'] / 1000:g} kbit/s ({src})", str(b["frames"]),
+                 _f(b["mean_pct"], "{:.2f} %")]
+        for name in ("10ms", "100ms", "1s"):
+            w = b["windows"][name]
+            cells.append("-" if w["peak_pct"] is None else
+                         f"{w['peak_pct']:.2f} % @ {_f(_rel(r, w['peak_start_s']))}")
+        rows.append(cells)
+    widths = [max(len(h), *(len(row[i]) for row in rows)) for i, h in enumerate(head)]
+    out.append("  ".join(h.ljust(w) for h, w in zip(head, widths)).rstrip())
+    out.extend("  ".join(c.ljust(w) for c, w in zip(row, widths)).rstrip() for row in rows)
+    for b in r.bus_load:
+        if b["mean_pct"] is not None:
+            out.append(f"  {str(b['channel'])}: |{_bar(b['mean_pct'], b['windows']['10ms']['peak_pct'])}| "
+                       f"0..100 % (# mean, + up to the 10 ms peak)")
+    return out
+
+
+def _bar(mean_pct: float, peak_pct: float | None, width: int = 50) -> str:
+    """``#`` up to the mean load, ``+`` on to the 10 ms peak, on a 0..100 % scale."""
+    n = max(0, min(width, round(mean_pct / 100.0 * width)))
+    k = max(n, min(width, round((peak_pct or 0) / 100.0 * width)))
+    return "#" * n + "+" * (k - n) + " " * (width - k)
+
+
 def format_report(report: TraceReport) -> str:
     r = report
     out: list[str] = []
@@ -108,11 +191,8 @@ def format_report(report: TraceReport) -> str:
         note = "violation (--strict-unknown)" if r.violations["unknown_ids"] else "not a violation"
         out.append("")
         out.append(f"unknown ids: {len(r.unknown_ids)} id(s), {r.unknown_frames} frame(s) ({note})")
-        for u in r.unknown_ids[:20]:
-            ch = f"{u['channel']} " if multi_channel else ""
-            out.append(f"  {ch}{u['id_hex']}  {u['count']} frame(s), first at line {u['first_line']}")
-        if len(r.unknown_ids) > 20:
-            out.append(f"  ... {len(r.unknown_ids) - 20} more")
+    out.extend(_timing_table(r, multi_channel))
+    out.extend(_bus_load_table(r))
     if r.error_frames or r.remote_frames:
         out.append(f"error frames: {r.error_frames}, remote frames: {r.remote_frames}")
     if r.corrupt_lines:

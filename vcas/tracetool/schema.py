@@ -1,5 +1,6 @@
 """JSON Schema (draft 2020-12) of the ``vcas trace inspect --json`` document, id
-``vcas.trace.inspect/1``. The tests validate every report they produce against it; print it with
+``vcas.trace.inspect/2`` (2 added ``timing`` and ``payload`` per id, known or unknown, and
+``bus_load`` per channel). The tests validate every report they produce against it; print it with
 ``python -m vcas.tracetool.schema``. Times ``*_s`` are the log's own timestamps (seconds, absolute
 for candump/BLF/CSV/TRC logs), durations ``*_ms`` milliseconds, ``line`` the line number in a
 text log (frame number in a BLF).
@@ -29,6 +30,31 @@ _gap = _obj({"start_s": _num, "end_s": _num, "duration_ms": _num, "missing_frame
 _e2e_example = _obj({"kind": {"enum": ["crc", "repeated", "wrong_sequence"]},
                      "t_s": _num_or_null, "line": _line, "counter": _int,
                      "previous_counter": _int}, ["kind", "t_s", "line", "counter"])
+_timing = _obj({
+    "intervals": _int, "mean_ms": _num_or_null, "median_ms": _num_or_null,
+    "p5_ms": _num_or_null, "p95_ms": _num_or_null, "p99_ms": _num_or_null,
+    "min_ms": _num_or_null, "max_ms": _num_or_null,
+    "largest_gap": {"oneOf": [{"type": "null"}, _obj({
+        "duration_ms": _num, "start_s": _num, "end_s": _num, "line": _line})]},
+    "nominal_cycle_ms": _num_or_null,
+    "nominal_from": {"enum": ["dbc", "guessed", None]},
+    "gap_threshold_ms": _num_or_null,
+    "gaps": {"type": ["integer", "null"], "minimum": 0},
+    "timestamps_backwards": _int,
+})
+_payload = _obj({
+    "dlc_values": {"type": "array", "items": _int},
+    "distinct": _int, "distinct_capped": {"type": "boolean"},
+    "changing_bytes": {"type": "array", "items": _int},
+    "changing_bytes_mask": _int,
+})
+_window = _obj({"peak_pct": _num_or_null, "peak_start_s": _num_or_null, "peak_bits": _int})
+_bus_load = _obj({
+    "channel": _str_or_null, "bitrate_bps": _int,
+    "bitrate_from": {"enum": ["option", "dbc", "assumed"]},
+    "frames": _int, "bits": _int, "duration_s": _num, "mean_pct": _num_or_null,
+    "windows": _obj({"10ms": _window, "100ms": _window, "1s": _window}),
+})
 _message = _obj({
     "channel": _str_or_null,
     "id": _int,
@@ -54,6 +80,8 @@ _message = _obj({
     "dlc": _obj({"expected": _int, "mismatches": _int,
                  "examples": {"type": "array",
                               "items": _obj({"t_s": _num_or_null, "line": _line, "dlc": _int})}}),
+    "timing": _timing,
+    "payload": _payload,
     "violation_count": _int,
 })
 _change = _obj({"t_s": _num, "line": _line, "from": _str_or_null, "to": {"type": "string"},
@@ -67,10 +95,10 @@ _brake = _obj({"t_request_s": _num, "line": _line,
 
 INSPECT_SCHEMA: dict = {
     "$schema": "https://json-schema.org/draft/2020-12/schema",
-    "$id": "vcas.trace.inspect/1",
+    "$id": "vcas.trace.inspect/2",
     "title": "vcas trace inspect report",
     **_obj({
-        "schema": {"const": "vcas.trace.inspect/1"},
+        "schema": {"const": "vcas.trace.inspect/2"},
         "file": {"type": "string"},
         "format": {"enum": ["candump-L", "candump", "asc", "blf", "trc", "csv", "mf4"]},
         "dbc": {"type": "array", "items": {"type": "string"}, "minItems": 1},
@@ -100,7 +128,9 @@ INSPECT_SCHEMA: dict = {
         "unknown": _obj({"frames": _int, "pooled_frames": _int, "ids": {"type": "array", "items": _obj({
             "channel": _str_or_null, "id": _int, "id_hex": {"type": "string"},
             "extended": {"type": "boolean"}, "count": _int, "first_s": _num_or_null,
-            "last_s": _num_or_null, "first_line": _line})}}),
+            "last_s": _num_or_null, "first_line": _line, "timing": _timing,
+            "payload": _payload})}}),
+        "bus_load": {"type": "array", "items": _bus_load},
         "timeline": {"oneOf": [{"type": "null"}, _obj({
             "mode_changes": {"type": "array", "items": _change},
             "ecu_state_changes": {"type": "array", "items": _change},

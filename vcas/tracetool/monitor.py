@@ -94,7 +94,10 @@ class Monitor:
         row.data, row.ts = fr.data, fr.timestamp_s
 
     def tick(self, now_s: float) -> None:
-        """Update rates and the bus load over the interval since the previous tick."""
+        """Update rates and the bus load over the interval since the previous tick (kept as
+        they are when that was under 0.1 s ago: the final view right after a refresh)."""
+        if self.t_prev is not None and now_s - self.t_prev < 0.1:
+            return
         if self.t_prev is not None and now_s > self.t_prev:
             dt = now_s - self.t_prev
             for key, row in self.rows.items():
@@ -111,6 +114,16 @@ class Monitor:
                 row.prev_count = s.count if s is not None else 0
         self.t_prev = now_s
 
+    def silent(self, now_s: float) -> list[str]:
+        """DBC messages with a cycle time whose last frame is older than their gap threshold."""
+        out = []
+        for key, row in self.rows.items():
+            s = self.ins.streams.get(key)
+            if (isinstance(s, _Stream) and s.gap_s is not None and row.ts is not None
+                    and now_s - row.ts > s.gap_s):
+                out.append(s.msg.name)
+        return sorted(out)
+
     def violations(self) -> dict:
         out = {"crc": 0, "repeated": 0, "wrong_sequence": 0, "dlc": 0, "gaps": 0}
         for s in self.ins.streams.values():
@@ -125,8 +138,10 @@ class Monitor:
     def render(self, now_s: float, header: str, width: int | None = None) -> list[str]:
         v = self.violations()
         total = sum(v.values())
+        silent = self.silent(now_s)
         lines = [f"{header}  {self.frames} frames  violations {total} ("
-                 + ", ".join(f"{k} {n}" for k, n in v.items()) + ")"]
+                 + ", ".join(f"{k} {n}" for k, n in v.items()) + ")"
+                 + (f"  SILENT now: {', '.join(silent)}" if silent else "")]
         load = ("bus load -" if self.load_pct is None else
                 f"bus load {self.load_pct:.1f} % of {self.bitrate_bps / 1000:g} kbit/s")
         lines.append(load + " (last interval, stuff bits counted)")
@@ -139,7 +154,11 @@ class Monitor:
             aid = key[1] & ~EXT_FLAG
             ident = _hex(aid, bool(key[1] & EXT_FLAG))
             age = "-" if row.ts is None else f"{max(0.0, (now_s - row.ts) * 1000):.0f}"
-            if msg is not None and s.e2e is not None:
+            quiet = (msg is not None and s.gap_s is not None and row.ts is not None
+                     and now_s - row.ts > s.gap_s)
+            if quiet:
+                e2e = f"SILENT crc {s.crc_errors} seq {s.wrong_sequence} rep {s.repeated}"
+            elif msg is not None and s.e2e is not None:
                 e2e = (f"{row.status} crc {s.crc_errors} seq {s.wrong_sequence} rep {s.repeated}")
             elif msg is not None:
                 e2e = "no E2E" + (f" dlc {s.dlc_count}" if s.dlc_count else "")
@@ -154,8 +173,9 @@ class Monitor:
                              key=lambda x: x[0])
             t0 = self.ins.start or 0.0
             lines.append("")
-            lines.append(f"brake timeline (s from the first frame; last {TIMELINE_LINES} of "
-                         f"{len(changes)} changes, {len(tl.events)} brake request(s) ended)")
+            lines.append(f"brake timeline (s from the first frame; {len(changes)} change(s), "
+                         f"the last {min(len(changes), TIMELINE_LINES)} shown; "
+                         f"{len(tl.events)} brake request(s) ended)")
             for t, what, c in changes[-TIMELINE_LINES:]:
                 frm = f"{c.from_} -> " if c.from_ is not None else "initial "
                 tgt = f"  target {c.target_decel_mps2:.2f} m/s^2" if c.target_decel_mps2 else ""
@@ -205,6 +225,8 @@ def _signals(msg, data: bytes) -> str:
         if sig.name in decoded and sig.name not in ("CRC", "COUNTER"):
             v = decoded[sig.name]
             unit = f" {sig.unit}" if sig.unit and isinstance(v, (int, float)) else ""
+            if isinstance(v, float):
+                v = f"{v:.6g}"
             parts.append(f"{sig.name}={v}{unit}")
     return " ".join(parts)
 

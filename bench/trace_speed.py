@@ -4,7 +4,10 @@ Generates vcas traffic in candump ``-L`` format with correct E2E (``vcas.traceto
 the four DBC messages at 100 Hz each, a braking episode every minute; 1.44 M frames per hour)
 for each length in ``--minutes`` (default 10 and 60), then inspects each in a fresh child
 process, twice: once for the time (no tracing) and ``ru_maxrss``, once under ``tracemalloc``
-for the peak of Python allocations. The streaming state is flat in the trace length; what grows
+for the peak of Python allocations. In the timed child python-can's ``can.LogReader`` iterates
+the same file (building a ``can.Message`` per frame and nothing else) alternately with the
+inspection, ``--repeats`` times each; the fastest of each gives ``ratio_inspect_to_logreader``
+(target <= 1.2), so a loaded machine slows both alike. The streaming state is flat in the trace length; what grows
 is the report's brake timeline (one entry per REQUEST_MODE/ECU_STATE change, capped at 1000 per
 list): run with ``--brake-every-s 0`` to see the flat part alone. Prints one JSON document.
 
@@ -34,30 +37,46 @@ sys.path.insert(0, str(REPO))
 from _machine import cpu_model  # noqa: E402  (bench/ is on sys.path as the script's folder)
 
 TARGET_HOUR_S = 60.0
+#: inspecting (timing of every id, bus load, E2E, timeline) against python-can's LogReader
+#: merely iterating the same file, both timed in the same process, alternately
+TARGET_RATIO = 1.2
 
 _CHILD = r"""
 import json, resource, sys, time, tracemalloc
+import can
 from vcas.tracetool import inspect_trace, load_dbcs
-path, mode = sys.argv[1], sys.argv[2]
+path, mode, repeats = sys.argv[1], sys.argv[2], int(sys.argv[3])
 dbcs = load_dbcs()
 rss0 = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
 if mode == "tracemalloc":
     tracemalloc.start()
-t0 = time.perf_counter()
-report = inspect_trace(path, dbcs)
-dt = time.perf_counter() - t0
+    repeats = 1
+inspect_s, reader_s = [], []
+for _ in range(repeats):
+    if mode == "plain":  # python-can's own reader, merely iterating the same file
+        t0 = time.perf_counter()
+        n = 0
+        for _msg in can.LogReader(path):
+            n += 1
+        reader_s.append(time.perf_counter() - t0)
+    t0 = time.perf_counter()
+    report = inspect_trace(path, dbcs)
+    inspect_s.append(time.perf_counter() - t0)
 rss1 = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
-out = {"inspect_s": dt, "frames": report.frames, "violations": report.violations,
-       "rss_delta_kib": rss1 - rss0, "rss_peak_kib": rss1}
+out = {"inspect_s": min(inspect_s), "inspect_all_s": inspect_s, "frames": report.frames,
+       "violations": report.violations, "rss_delta_kib": rss1 - rss0, "rss_peak_kib": rss1}
+if reader_s:
+    out["logreader_s"] = min(reader_s)
+    out["logreader_all_s"] = reader_s
 if mode == "tracemalloc":
     out["tracemalloc_peak_kib"] = tracemalloc.get_traced_memory()[1] / 1024
 print(json.dumps(out))
 """
 
 
-def _child(path: Path, mode: str) -> dict:
+def _child(path: Path, mode: str, repeats: int = 1) -> dict:
     env = dict(os.environ, PYTHONPATH=str(REPO) + os.pathsep + os.environ.get("PYTHONPATH", ""))
-    res = subprocess.run([sys.executable, "-c", _CHILD, str(path), mode], capture_output=True,
+    res = subprocess.run([sys.executable, "-c", _CHILD, str(path), mode, str(repeats)], capture_output=True,
                          text=True, env=env, check=False)
     if res.returncode != 0:
         raise SystemExit(f"bench child failed: {res.stderr.strip().splitlines()[-1:]}")
@@ -74,6 +93,9 @@ def main() -> int:
                     help="format of the inspected trace (default: log = candump -L)")
     ap.add_argument("--keep", type=Path, default=None, help="keep the generated traces in DIR")
     ap.add_argument("--profile", action="store_true", help="cProfile the shortest run (stderr)")
+    ap.add_argument("--repeats", type=int, default=3,
+                    help="alternate LogReader and inspect this many times per trace, keep the "
+                    "fastest of each (default 3)")
     args = ap.parse_args()
 
     from vcas.tracetool.synth import synthesize_vcas_trace, write_candump_l
@@ -96,12 +118,15 @@ def main() -> int:
                 path.unlink()
                 path = other
             gen_s = time.perf_counter() - t0
-            timed = _child(path, "plain")
+            timed = _child(path, "plain", max(1, args.repeats))
             traced = _child(path, "tracemalloc")
             runs.append({
                 "minutes": minutes, "frames": frames, "file_mb": round(path.stat().st_size / 1e6, 1),
                 "generate_s": round(gen_s, 2), "inspect_s": round(timed["inspect_s"], 2),
                 "frames_per_s": round(frames / timed["inspect_s"]),
+                "logreader_s": round(timed["logreader_s"], 3),
+                "logreader_frames_per_s": round(frames / timed["logreader_s"]),
+                "ratio_inspect_to_logreader": round(timed["inspect_s"] / timed["logreader_s"], 3),
                 "rss_peak_mb": round(timed["rss_peak_kib"] / 1024, 1),
                 "rss_delta_mb": round(timed["rss_delta_kib"] / 1024, 2),
                 "tracemalloc_peak_mb": round(traced["tracemalloc_peak_kib"] / 1024, 3),
@@ -137,6 +162,9 @@ def main() -> int:
         "hour_inspect_s_est": round(hour_s, 2),
         "target_hour_s": TARGET_HOUR_S,
         "meets_target": hour_s < TARGET_HOUR_S,
+        "ratio_inspect_to_logreader": max(r["ratio_inspect_to_logreader"] for r in runs),
+        "target_ratio": TARGET_RATIO,
+        "meets_ratio": max(r["ratio_inspect_to_logreader"] for r in runs) <= TARGET_RATIO,
         "memory_ratio_longest_to_shortest": round(
             longest["tracemalloc_peak_mb"] / max(runs[0]["tracemalloc_peak_mb"], 1e-9), 3),
     }

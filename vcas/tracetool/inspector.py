@@ -70,7 +70,9 @@ from .busload import LoadMeter, frame_bits
 from .codec import E2EChecker, SignalExtractor
 from .dbcs import EXT_FLAG, VCAS_TIMELINE, DbcSet, load_dbcs
 from .readers import TraceReader, open_trace
-from .stats import RELATIVE_RESOLUTION, IntervalStats
+from .stats import _LOG2_FLOOR, _SCALE, FLOOR_S, RELATIVE_RESOLUTION, IntervalStats
+
+_log2 = math.log2
 from .timeline import BrakeTimeline
 
 __all__ = ["SCHEMA_ID", "InspectConfig", "TraceReport", "inspect_trace"]
@@ -242,13 +244,14 @@ class _Stream(_Base):
     __slots__ = ("msg", "source", "cfg", "cycle_s", "gap_s", "length", "gaps", "gap_stats",
                  "gap_examples", "dlc_count", "dlc_examples", "e2e", "e2e_checked", "crc_errors",
                  "repeated", "wrong_sequence", "lost", "interleaved", "e2e_examples", "ref_counter",
-                 "prev_ts", "c1", "c2", "bad", "sink", "extract")
+                 "prev_ts", "c1", "c2", "bad", "sink", "extract", "checked")
 
     def __init__(self, channel, msg, source, cfg: InspectConfig, e2e_checker, sink=None,
                  extract=None, meter=None) -> None:
         self._init_base(channel, msg.frame_id, msg.is_extended_frame, meter)
         self.msg, self.source, self.cfg = msg, source, cfg
         self.gap_stats = IntervalStats()
+        self.checked: dict = {}  # payload -> (CRC ok, timeline signal values or None)
         self.cycle_s = msg.cycle_time / 1000.0 if msg.cycle_time else None
         # judged half a cycle above N*T so that timestamp jitter cannot decide: with N = 3 a gap
         # means at least 3 consecutive frames missing (an interval of about 4 T or more)
@@ -284,8 +287,17 @@ class _Stream(_Base):
                     if gap is not None and dt > gap:
                         self.gap_stats.add(dt)
                         self._gap(last, ts, line)
-                    else:
-                        self.stats.add(dt)
+                    else:  # IntervalStats.add, inlined (the hot loop)
+                        st = self.stats
+                        st.count += 1
+                        st.total += dt
+                        if dt > st.max:
+                            st.max = dt
+                        if dt < st.min:
+                            st.min = dt
+                        b = int((_log2(dt) - _LOG2_FLOOR) * _SCALE) if dt >= FLOOR_S else -1
+                        h = st.hist
+                        h[b] = h.get(b, 0) + 1
             self.last_ts = ts
         if len(data) != self.length:
             self.dlc_count += 1
@@ -293,18 +305,30 @@ class _Stream(_Base):
                 self.dlc_examples.append({"t_s": ts, "line": line, "dlc": len(data)})
             self.bad += 1
             return
-        chk = self.e2e
-        if chk is not None:
+        # the CRC verdict and the timeline's signals depend on the payload alone: once per
+        # distinct payload (bounded like the payload memory)
+        known = self.checked.get(data)
+        if known is None:
+            known = self._check(data)
+        ok, values = known
+        if self.e2e is not None:
             self.e2e_checked += 1
-            if not chk.check(data):
+            if not ok:
                 self.crc_errors += 1
                 self.bad += 1
                 self._e2e_example("crc", ts, line, data[1] & 0x0F)
                 return
             self._counter(ts, data[1] & 0x0F, line)
-        sink = self.sink
-        if sink is not None and ts is not None:
-            sink(ts, self.extract(data), line)
+        if values is not None and ts is not None:
+            self.sink(ts, values, line)
+
+    def _check(self, data: bytes) -> tuple:
+        ok = self.e2e.check(data) if self.e2e is not None else True
+        values = self.extract(data) if (ok and self.sink is not None) else None
+        if len(self.checked) >= MAX_PAYLOADS:
+            self.checked.clear()
+        known = self.checked[data] = (ok, values)
+        return known
 
     def _gap(self, start, end, line, to_end=False, from_start=False) -> None:
         self.gaps += 1

@@ -11,13 +11,15 @@ last interval, the brake timeline so far (vcas DBC) and the violation counter.
 On a terminal the view is redrawn in place (ANSI: cursor home, clear to the end) every
 ``interval_s``; when the output is not a terminal (a pipe, a file, a CI log) each refresh is
 printed as a plain block under a ``--- t = ... s ---`` line. ``log`` receives every block as
-printed in plain form. Ctrl-C ends the loop; the last view is printed in plain form with a
+printed in plain form. Ctrl-C (or SIGTERM) ends the loop; the last view is printed in plain form with a
 summary line, so what the user saw stays on the screen.
 """
 from __future__ import annotations
 
 import shutil
+import signal
 import sys
+import threading
 import time
 from dataclasses import dataclass
 
@@ -238,6 +240,26 @@ def _frame(msg, channel: str | None) -> TraceFrame:
                       msg.is_error_frame, msg.is_fd)
 
 
+def _stop_on_sigterm():
+    """SIGTERM ends the monitor as Ctrl-C does (a shell starts background jobs with SIGINT
+    ignored, so `kill -INT` cannot stop them; `kill` can). Only in the main thread."""
+    if threading.current_thread() is not threading.main_thread():
+        return None
+
+    def handler(signum, frame):
+        raise KeyboardInterrupt
+
+    try:
+        return signal.signal(signal.SIGTERM, handler)
+    except (ValueError, OSError):
+        return None
+
+
+def _restore_sigterm(previous) -> None:
+    if previous is not None:
+        signal.signal(signal.SIGTERM, previous)
+
+
 def run_monitor(recv, dbcs: DbcSet, *, title: str, channel: str | None = None,
                 out=None, log=None, interval_s: float | None = None,
                 duration_s: float | None = None, bitrate_bps: int | None = None,
@@ -275,6 +297,7 @@ def run_monitor(recv, dbcs: DbcSet, *, title: str, channel: str | None = None,
 
     if tty:
         out.write(HIDE_CURSOR)
+    previous_term = _stop_on_sigterm()
     try:
         while True:
             now = clock()
@@ -297,6 +320,7 @@ def run_monitor(recv, dbcs: DbcSet, *, title: str, channel: str | None = None,
     except KeyboardInterrupt:
         interrupted = True
     finally:
+        _restore_sigterm(previous_term)
         if tty:
             out.write(SHOW_CURSOR + CLEAR)
     draw(final=True)

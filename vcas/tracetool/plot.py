@@ -153,8 +153,6 @@ def plot_trace(path: str | os.PathLike, dbcs: DbcSet, out: str | os.PathLike,
     loads: dict = {}
     if bus_load:
         loads = _draw_bus_load(axes[-1], meters, keys_by_ch, dbcs, bitrates, t0)
-        for ch, d in loads.items():
-            samples[f"bus load {ch}"] = d["windows"]
     for ax, panel in zip(axes, panels):
         units = []
         for msg, sig in panel:
@@ -176,6 +174,8 @@ def plot_trace(path: str | os.PathLike, dbcs: DbcSet, out: str | os.PathLike,
         ax.set_ylabel(" / ".join(dict.fromkeys(units)) if units else "")
         ax.grid(True, alpha=0.3)
         ax.legend(loc="upper left", fontsize="small")
+    for ch, d in loads.items():
+        samples[f"bus load {ch}"] = d["windows"]
     axes[-1].set_xlabel("time from the first frame [s]")
     fig.suptitle(title or f"{Path(path).name} ({reader.format})")
     try:

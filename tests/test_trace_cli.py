@@ -594,3 +594,27 @@ def test_inspect_json_of_every_format_follows_the_schema(capsys, tmp_path, clean
     doc = json.loads(out)
     jsonschema.validate(doc, INSPECT_SCHEMA)
     assert doc["format"] == fmt
+
+
+@pytest.mark.skipif(not HIL, reason="hil package not installed")
+def test_readme_trace_examples_match_a_fresh_hil_run(capsys, tmp_path, monkeypatch):
+    """The README's `vcas trace inspect out/hil/ccrs/trace.log` block and the plot sample counts
+    are what the bench produces today (run it again, compare line by line)."""
+    readme = (Path(__file__).resolve().parents[1] / "README.md").read_text().splitlines()
+    _, trace = hil_run(tmp_path)
+    monkeypatch.chdir(tmp_path)  # the README shows the path relative to the working directory
+    (tmp_path / "out" / "hil").mkdir(parents=True)
+    (tmp_path / "out" / "hil" / "ccrs").symlink_to(trace.parent)
+    rel = "out/hil/ccrs/trace.log"
+    capsys.readouterr()
+    rc, out, _ = cli(capsys, "inspect", rel)
+    start = readme.index(f"$ vcas trace inspect {rel}") + 1
+    shown, got = readme[start:readme.index("```", start)], out.rstrip("\n").splitlines()
+    # the DBC path is shown relative to the working directory: the repository root there
+    assert shown[1] == "dbc    dbc/vcas.dbc" and got[1].endswith("/dbc/vcas.dbc")
+    assert shown[:1] + shown[2:] == got[:1] + got[2:]
+    cli(capsys, "convert", rel, "out/hil/ccrs/trace.blf")
+    capsys.readouterr()
+    rc, out, _ = cli(capsys, "plot", "out/hil/ccrs/trace.blf", "-o", "out/hil/ccrs/trace.png")
+    i = readme.index("$ vcas trace plot out/hil/ccrs/trace.blf -o out/hil/ccrs/trace.png")
+    assert rc == 0 and readme[i + 1] == out.strip()

@@ -618,3 +618,20 @@ def test_readme_trace_examples_match_a_fresh_hil_run(capsys, tmp_path, monkeypat
     rc, out, _ = cli(capsys, "plot", "out/hil/ccrs/trace.blf", "-o", "out/hil/ccrs/trace.png")
     i = readme.index("$ vcas trace plot out/hil/ccrs/trace.blf -o out/hil/ccrs/trace.png")
     assert rc == 0 and readme[i + 1] == out.strip()
+
+
+def test_every_trace_subcommand_has_a_plain_text_description(capsys):
+    from vcas.cli import build_parser
+
+    parser = build_parser()
+    trace = next(a for a in parser._actions if getattr(a, "choices", None) and "trace" in a.choices)
+    trace_parser = trace.choices["trace"]
+    sub = next(a for a in trace_parser._actions if getattr(a, "choices", None))
+    assert set(sub.choices) == {"inspect", "decode", "plot", "convert", "monitor"}
+    for name, p in [("trace", trace_parser), *sub.choices.items()]:
+        text = p.format_help()
+        assert p.description and len(p.description) > 40, name
+        for markup in ("``", ":data:", ":func:", ":class:", ":mod:"):
+            assert markup not in text, (name, markup)
+    convert_help = sub.choices["convert"].format_help()
+    assert ".mf4" in convert_help and ".gz" in convert_help

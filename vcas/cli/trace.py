@@ -30,7 +30,9 @@ _DBC_HELP = ("DBC file (default: dbc/vcas.dbc), or .arxml/.kcd/.sym through cant
 def add_subparser(subparsers) -> None:
     p = subparsers.add_parser(
         "trace", help="inspect, decode, plot and convert CAN logs",
-        description=f"CAN log tools. Log formats by suffix: {_SUFFIXES}.")
+        description=f"CAN log tools: inspect (bus health, timing of every id, bus load), decode, "
+        f"plot, convert, and a live monitor. Log formats by suffix: {_SUFFIXES}; - reads a "
+        f"candump log from standard input.")
     sub = p.add_subparsers(dest="trace_command", metavar="SUBCOMMAND")
     p.set_defaults(func=lambda args: (p.print_help(), 2)[1])
 
@@ -43,7 +45,7 @@ def add_subparser(subparsers) -> None:
                         help="bus bitrate for the bus load, for every channel or one "
                         "(can1=250000); repeatable; default: the DBC's Baudrate, else 500000")
 
-    ins = sub.add_parser("inspect", help="bus health: cycle times, gaps, E2E, DLC, brake timeline",
+    ins = sub.add_parser("inspect", help="bus health: cycle times, gaps, E2E, DLC, timing of every id, bus load, brake timeline",
                          description="Check a log against the DBCs: per message count, cycle "
                          "time mean/p99/max against GenMsgCycleTime, gaps longer than 3 cycles, "
                          "E2E CRC and counter errors, DLC mismatches; for every id, known or not, "
@@ -52,7 +54,8 @@ def add_subparser(subparsers) -> None:
                          "bytes that change; the bus load per channel (mean and peak in 10 ms, "
                          "100 ms and 1 s windows, stuff bits counted per frame); for vcas traces "
                          "the brake timeline.")
-    ins.add_argument("file", metavar="FILE", help=f"log file ({_SUFFIXES})")
+    ins.add_argument("file", metavar="FILE", help=f"log file ({_SUFFIXES}), or - for a candump "
+                     "log on standard input")
     dbc_arg(ins)
     ins.add_argument("--json", action="store_true", help="print one JSON document (schema vcas.trace.inspect/1)")
     ins.add_argument("--strict", action="store_true", help="exit 1 when any violation was found")

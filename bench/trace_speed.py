@@ -13,6 +13,7 @@ list): run with ``--brake-every-s 0`` to see the flat part alone. Prints one JSO
 
     .venv/bin/python bench/trace_speed.py [--minutes 10 60] [--rate-hz 100] [--brake-every-s 60]
                                           [--format log|log.gz|blf|mf4] [--keep DIR] [--profile]
+                                          [--repeats 3]
 
 ``--format`` inspects the same traffic in another format (converted from the candump log with
 ``vcas trace convert``'s writer; the conversion counts as generation time).

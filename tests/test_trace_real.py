@@ -74,10 +74,10 @@ def test_real_trace_bus_load_against_a_literal_transmitter(report):
 
 
 def test_readme_shows_todays_output_of_the_real_trace(report, monkeypatch):
-    monkeypatch.chdir(DATA)
-    text = format_report(inspect_trace(REAL.name, load_dbcs())).splitlines()
+    monkeypatch.chdir(README.parent)  # paths are shown relative to the working directory
+    text = format_report(inspect_trace("tests/data/" + REAL.name, load_dbcs())).splitlines()
     readme = README.read_text().splitlines()
-    start = readme.index("$ cd tests/data && vcas trace inspect vcan0_ccrs_candump.log.gz") + 1
+    start = readme.index("$ vcas trace inspect tests/data/vcan0_ccrs_candump.log.gz") + 1
     block = readme[start:readme.index("```", start)]
     # the README shows the tables in full and elides part of the timeline and the details
     head = block[:block.index("brake timeline (s from trace start)")]

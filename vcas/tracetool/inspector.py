@@ -651,9 +651,7 @@ class Inspector:
             s = _Unknown(channel, aid, ext, meter)
             self.unknown[key] = s
         else:
-            s = _Unknown(channel, aid, ext, meter)  # its own bits, the pool's counts
-            s.payloads = {}
-            s = _Pooled(s, self.pool)
+            s = _Pooled(_Unknown(channel, aid, ext, meter), self.pool)  # its bits, the pool's counts
         self.streams[key] = s
         return s
 

@@ -10,10 +10,14 @@ Data flow::
     (candump -L / default, ASC,                          |        (report.format_report | to_dict JSON)
      BLF, TRC, CSV)                                      +--> decode.decode_lines -> text lines
                  dbcs.load_dbcs -> DbcSet ---------------+--> plot.plot_trace -> PNG
-                                                         +--> convert.convert_trace -> another log
+    (DBC, ARXML, KCD; several at once)                   +--> convert.convert_trace -> another log
+    bus.recv (python-can) --> monitor.run_monitor --> Inspector.feed_one -> a live view
+
+Per frame the inspector also keeps every id's timing (stats.IntervalStats) and payloads, and
+each channel's bus load (busload.frame_bits, busload.LoadMeter).
 
 Everything streams: memory does not grow with the length of the log (except ``plot``, which
-keeps the plotted samples).
+keeps the plotted samples). ``-`` as a path reads a candump log from standard input.
 """
 from .convert import ConvertResult, convert_trace, write_frames
 from .dbcs import DbcSet, load_dbcs

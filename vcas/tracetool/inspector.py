@@ -56,6 +56,18 @@ Per message the DBC knows (``GenMsgCycleTime`` = T, when it has one):
 * unknown ids (not in any DBC) are counted per id and are not a violation unless
   ``strict_unknown``.
 * for vcas traces the brake timeline (:mod:`vcas.tracetool.timeline`).
+
+For every (channel, id), known or unknown (``timing``, ``payload`` in the report; README
+"Timing and payloads of every id"): all intervals in an :class:`IntervalStats` (mean, median,
+p5/p95/p99 as tight upper bounds, see :mod:`vcas.tracetool.stats`), the largest interval and
+where it ended, the DBC cycle or one guessed from the median (:func:`guess_cycle_ms`) with the
+intervals over (gap_cycles + 0.5) of it, the DLCs, distinct payloads (at most MAX_PAYLOADS
+remembered) and a mask of the bytes that change. Per channel the bus load
+(:mod:`vcas.tracetool.busload`), the bitrate from :func:`resolve_bitrate`.
+
+The hot loop (:meth:`Inspector.run`) looks each payload up once per frame in its id's payload
+dictionary: the bits on the wire, the CRC verdict and the timeline signals are computed once per
+distinct payload.
 """
 from __future__ import annotations
 

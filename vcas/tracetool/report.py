@@ -144,7 +144,8 @@ def format_report(report: TraceReport) -> str:
     r = report
     out: list[str] = []
     dur = r.duration_s
-    out.append(f"trace  {r.file}  ({r.format}, {r.frames} frames"
+    shown = "- (standard input)" if r.file == "-" else r.file
+    out.append(f"trace  {shown}  ({r.format}, {r.frames} frames"
                + (f", {dur:.3f} s" if dur is not None else ", no timestamps") + ")")
     out.append("dbc    " + ", ".join(_shown_path(d) for d in r.dbc))
     out.append("")

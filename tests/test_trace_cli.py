@@ -96,7 +96,7 @@ def test_inspect_json_document(capsys, faulty_log):
     assert rc == 1
     doc = json.loads(out)  # exactly one JSON document on stdout
     jsonschema.validate(doc, INSPECT_SCHEMA)
-    assert doc["schema"] == "vcas.trace.inspect/1" and doc["violation_count"] == 1
+    assert doc["schema"] == "vcas.trace.inspect/2" and doc["violation_count"] == 1
     assert doc["violations"]["e2e_crc"] == 1 and doc["unknown"]["frames"] == 1
     status = next(m for m in doc["messages"] if m["name"] == "BRAKE_ECU_STATUS")
     assert status["e2e"]["crc_errors"] == 1 and status["e2e"]["examples"][0]["kind"] == "crc"
@@ -413,6 +413,7 @@ def test_convert_to_gzip_and_inspect_it_directly(capsys, tmp_path, clean_log, su
         doc = json.loads(out)
         for m in doc["messages"]:
             del m["channel"]  # TRC numbers channels, CSV has none
+            del m["timing"]["largest_gap"]["line"]  # ASC, TRC, CSV have header lines
         docs.append({k: doc[k] for k in ("frames", "messages", "violations", "violation_count")})
     assert docs[0] == docs[1]
     assert docs[0]["frames"] == docs[1]["frames"] and docs[1]["violation_count"] == 0
@@ -593,3 +594,44 @@ def test_inspect_json_of_every_format_follows_the_schema(capsys, tmp_path, clean
     doc = json.loads(out)
     jsonschema.validate(doc, INSPECT_SCHEMA)
     assert doc["format"] == fmt
+
+
+@pytest.mark.skipif(not HIL, reason="hil package not installed")
+def test_readme_trace_examples_match_a_fresh_hil_run(capsys, tmp_path, monkeypatch):
+    """The README's `vcas trace inspect out/hil/ccrs/trace.log` block and the plot sample counts
+    are what the bench produces today (run it again, compare line by line)."""
+    readme = (Path(__file__).resolve().parents[1] / "README.md").read_text().splitlines()
+    _, trace = hil_run(tmp_path)
+    monkeypatch.chdir(tmp_path)  # the README shows the path relative to the working directory
+    (tmp_path / "out" / "hil").mkdir(parents=True)
+    (tmp_path / "out" / "hil" / "ccrs").symlink_to(trace.parent)
+    rel = "out/hil/ccrs/trace.log"
+    capsys.readouterr()
+    rc, out, _ = cli(capsys, "inspect", rel)
+    start = readme.index(f"$ vcas trace inspect {rel}") + 1
+    shown, got = readme[start:readme.index("```", start)], out.rstrip("\n").splitlines()
+    # the DBC path is shown relative to the working directory: the repository root there
+    assert shown[1] == "dbc    dbc/vcas.dbc" and got[1].endswith("/dbc/vcas.dbc")
+    assert shown[:1] + shown[2:] == got[:1] + got[2:]
+    cli(capsys, "convert", rel, "out/hil/ccrs/trace.blf")
+    capsys.readouterr()
+    rc, out, _ = cli(capsys, "plot", "out/hil/ccrs/trace.blf", "-o", "out/hil/ccrs/trace.png")
+    i = readme.index("$ vcas trace plot out/hil/ccrs/trace.blf -o out/hil/ccrs/trace.png")
+    assert rc == 0 and readme[i + 1] == out.strip()
+
+
+def test_every_trace_subcommand_has_a_plain_text_description(capsys):
+    from vcas.cli import build_parser
+
+    parser = build_parser()
+    trace = next(a for a in parser._actions if getattr(a, "choices", None) and "trace" in a.choices)
+    trace_parser = trace.choices["trace"]
+    sub = next(a for a in trace_parser._actions if getattr(a, "choices", None))
+    assert set(sub.choices) == {"inspect", "decode", "plot", "convert", "monitor"}
+    for name, p in [("trace", trace_parser), *sub.choices.items()]:
+        text = p.format_help()
+        assert p.description and len(p.description) > 40, name
+        for markup in ("``", ":data:", ":func:", ":class:", ":mod:"):
+            assert markup not in text, (name, markup)
+    convert_help = sub.choices["convert"].format_help()
+    assert ".mf4" in convert_help and ".gz" in convert_help

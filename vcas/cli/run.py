@@ -82,6 +82,10 @@ def add_run_arguments(p: argparse.ArgumentParser) -> None:
     g.add_argument("--every", type=_positive_int, default=None, metavar="N",
                    help="run the detector on every N-th frame only (the paper uses 2 on a "
                         "Jetson)")
+    g.add_argument("--far-field", action="store_true", default=None,
+                   help="yolox: also run the model on the region around the horizon of every "
+                        "camera at the tile's pixel scale, for distant cars ([detector] "
+                        "far_field)")
     g = p.add_argument_group("tracking and risk")
     g.add_argument("--scorer", choices=("ttc", "paper"), default=None,
                    help="collision-confidence scorer (default: [risk] scorer, 'ttc')")
@@ -101,6 +105,9 @@ def add_run_arguments(p: argparse.ArgumentParser) -> None:
                    help="write the annotated stitched video here (.mp4: mp4v, .avi: MJPG)")
     g.add_argument("--save-detections", default=None, metavar="JSONL",
                    help="record every frame's detections as JSON lines (replay:FILE reads them)")
+    g.add_argument("--save-tracks", default=None, metavar="JSONL",
+                   help="record every frame's tracks as JSON lines: id, box, label, role, range, "
+                        "closing speed, TTC, brake light, in-corridor, confidence")
     g.add_argument("--config", default=None, metavar="TOML", help="vcas config file")
     g.add_argument("--progress-every", type=_positive_int, default=100, metavar="N",
                    help="progress line every N frames when stderr is not a terminal")
@@ -161,7 +168,8 @@ def _configs(args: argparse.Namespace, app: AppConfig):
     det = app.detector
     over = {}
     for arg, key in (("device", "device"), ("input_mode", "input_mode"),
-                     ("threshold", "score_threshold"), ("every", "detect_every_n_frames")):
+                     ("threshold", "score_threshold"), ("every", "detect_every_n_frames"),
+                     ("far_field", "far_field")):
         v = getattr(args, arg, None)
         if v is not None:
             over[key] = v
@@ -203,6 +211,10 @@ def build_pipeline(args: argparse.Namespace, app: AppConfig | None = None, *,
         ctx.closers.append(detector.close)
         if backend is not None and not hasattr(backend, "update") and callable(backend):
             backend = backend(camera)
+        save_tracks = getattr(args, "save_tracks", None)
+        if save_tracks and backend is None:
+            raise UserError("--save-tracks needs tracking and risk (drop --no-risk; a single "
+                            "source or a [calibration] with one camera per source)")
         out = getattr(args, "out", None)
         if out:
             ctx.sink = VideoSink(out, camera.fps_hz, camera.frame_size_wh)
@@ -213,15 +225,31 @@ def build_pipeline(args: argparse.Namespace, app: AppConfig | None = None, *,
 
             ctx.detections_writer = ReplayWriter(save)
             ctx.closers.append(ctx.detections_writer.close)
+        tracks_writer = None
+        if save_tracks:
+            from vcas.pipeline import TrackLogWriter
+
+            tracks_writer = TrackLogWriter(save_tracks, getattr(backend, "scorer", None))
+            ctx.closers.append(tracks_writer.close)
         ctx.pipeline = PerceptionPipeline(
             camera, detector, backend=backend, sink=ctx.sink, on_result=on_result,
             detect_every_n_frames=det_cfg.detect_every_n_frames,
             detections_writer=ctx.detections_writer,
-            max_frames=getattr(args, "max_frames", None))
+            max_frames=getattr(args, "max_frames", None), tracks_writer=tracks_writer,
+            brake_threshold=_brake_threshold(app))
     except BaseException:
         ctx.close()
         raise
     return ctx
+
+
+def _brake_threshold(app: AppConfig) -> float:
+    """The confidence above which the policy brakes ([policy] brake_confidence), for the run
+    summary's ``frames_over_threshold``."""
+    try:
+        return float(app.policy.brake_confidence)
+    except ImportError:  # no actuation package installed: the paper's 60 %
+        return 0.6
 
 
 class ProgressPrinter:
@@ -301,6 +329,12 @@ def print_summary(ctx: RunContext, summary, out=None, as_json: bool = False) -> 
     if ctx.sink is not None:
         line += f", {summary.frames_written} written to {ctx.sink.path}"
     out.write(line + "\n")
+    if summary.risk is not None:
+        r = summary.risk
+        out.write(f"risk: max confidence {r['max_confidence']:.2f}, "
+                  f"{r['frames_over_threshold']} frame(s) over the brake threshold "
+                  f"{r['brake_threshold']:.2f}, {r['invalid_frames']} invalid, "
+                  f"{r['tracks']} confirmed track(s)\n")
     rows = [f"{'stage':<12} {'mean ms':>9} {'p95 ms':>9} {'frames':>7}"]
     for stage, s in summary.stages.items():
         rows.append(f"{stage:<12} {s['mean_ms']:>9.2f} {s['p95_ms']:>9.2f} {s['n']:>7d}")

@@ -7,6 +7,7 @@ One interface, several backends, chosen by a spec string (``make_detector``):
 
     rtdetr:DIR    a HuggingFace transformers RT-DETR / RT-DETRv2 checkpoint directory (torch)
     onnx:FILE     the same model exported to ONNX (ONNX Runtime: TensorRT, CUDA or CPU EP)
+    yolox:FILE    a COCO-pretrained YOLOX ONNX export (ONNX Runtime), see vcas.detect.yolox
     replay:FILE   detections recorded as JSON lines (one line per frame), see vcas.detect.replay
     none          no detections (plumbing, ingest/overlay benchmarks)
 
@@ -81,7 +82,8 @@ def normalize_label(name: str) -> str:
 class DetectorConfig:
     """``[detector]`` section of the config file."""
 
-    # detector used when ``vcas run`` gets no --detector: rtdetr:DIR | onnx:FILE | replay:FILE | none
+    # detector used when ``vcas run`` gets no --detector:
+    # rtdetr:DIR | onnx:FILE | yolox:FILE | replay:FILE | none
     spec: str = "none"
     score_threshold: float = 0.5
     # "tiles": the camera tiles as a batch (one model input per camera, full resolution);
@@ -111,6 +113,10 @@ class DetectorConfig:
     class_names: tuple[str, ...] = ()
     # tiles mode: do not run the model on blank tiles of dropped or stale cameras
     skip_blank_tiles: bool = True
+    # yolox: a second model input per camera, the region around the horizon at the tile's own
+    # pixel scale (distant cars 1/r larger), merged with the full-tile boxes
+    far_field: bool = False
+    far_field_center_y_frac: float = 0.5  # horizon row of the far-field crop / tile height
 
     def __post_init__(self) -> None:
         if not (0.0 <= self.score_threshold <= 1.0) or math.isnan(self.score_threshold):
@@ -127,6 +133,8 @@ class DetectorConfig:
             raise ValueError("max_detections_per_image must be >= 1")
         if self.detect_every_n_frames < 1:
             raise ValueError("detect_every_n_frames must be >= 1")
+        if not (0.0 <= self.far_field_center_y_frac <= 1.0):
+            raise ValueError("far_field_center_y_frac must lie in [0, 1]")
 
     def classes_for(self, role: str) -> tuple[str, ...] | None:
         return {"vehicle": self.vehicle_classes, "pedestrian": self.pedestrian_classes,
@@ -278,6 +286,7 @@ class NoDetector(Detector):
 BACKENDS: dict[str, str] = {
     "rtdetr": "vcas.detect.rtdetr:RTDetrDetector",
     "onnx": "vcas.detect.onnx:OnnxDetector",
+    "yolox": "vcas.detect.yolox:YoloxDetector",
     "replay": "vcas.detect.replay:ReplayDetector",
     "none": "vcas.detect:NoDetector",
 }
@@ -288,7 +297,8 @@ def parse_spec(spec: str) -> tuple[str, str]:
     rtdetr, ``*.onnx`` -> onnx, ``*.jsonl``/``*.json`` -> replay."""
     s = str(spec).strip()
     if not s:
-        raise UserError("detector: empty spec (use rtdetr:DIR, onnx:FILE, replay:FILE or none)")
+        raise UserError("detector: empty spec (use rtdetr:DIR, onnx:FILE, yolox:FILE, "
+                        "replay:FILE or none)")
     name, sep, arg = s.partition(":")
     if sep and name in BACKENDS:
         return name, arg
@@ -302,11 +312,12 @@ def parse_spec(spec: str) -> tuple[str, str]:
     if p.is_dir():
         return "rtdetr", s
     raise UserError(f"detector: unknown detector '{spec}' (use rtdetr:DIR, onnx:FILE, "
-                    "replay:FILE or none)")
+                    "yolox:FILE, replay:FILE or none)")
 
 
 def make_detector(spec: str, config: DetectorConfig = DetectorConfig()) -> Detector:
-    """Build the detector a spec names: ``rtdetr:DIR``, ``onnx:FILE``, ``replay:FILE``, ``none``."""
+    """Build the detector a spec names: ``rtdetr:DIR``, ``onnx:FILE``, ``yolox:FILE``,
+    ``replay:FILE``, ``none``."""
     name, arg = parse_spec(spec)
     if name != "none" and not arg:
         raise UserError(f"detector '{name}' needs a path: {name}:PATH")

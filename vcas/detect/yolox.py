@@ -47,7 +47,7 @@ from vcas.errors import UserError
 from vcas.types import Detections, StitchedFrame
 
 __all__ = ["COCO_CLASSES", "YOLOX_ROLES", "YoloxDetector", "class_aware_nms", "decode_yolox",
-           "far_field_region", "letterbox", "yolox_grid"]
+           "far_field_region", "letterbox", "yolox_class_map", "yolox_grid"]
 
 log = logging.getLogger("vcas.detect")
 
@@ -160,6 +160,23 @@ def decode_yolox(output: np.ndarray, r: float, grid: tuple[np.ndarray, np.ndarra
     return sc[keep].astype(np.float64), lb[keep].astype(np.int64), xyxy[keep].astype(np.float64)
 
 
+def yolox_class_map(class_names: Sequence[str], config: DetectorConfig) -> DetectorConfig:
+    """``config`` with the YOLOX roles (:data:`YOLOX_ROLES`) filled in for the role lists it
+    leaves unset: those of their labels the model has, minus any the config gives to another
+    role (``vehicle_classes = [..., "bicycle"]`` takes bicycle off pedestrian). A model with
+    none of them keeps the generic defaults."""
+    have = set(class_names)
+    taken = {n for r in ("vehicle", "pedestrian", "brake_on", "brake_off")
+             for n in (config.classes_for(r) or ())}
+    over = {}
+    for role, names in YOLOX_ROLES.items():
+        if config.classes_for(role) is None:
+            mine = tuple(n for n in names if n in have and n not in taken)
+            if mine:
+                over[f"{role}_classes"] = mine
+    return dataclasses.replace(config, **over) if over else config
+
+
 def far_field_region(tile_w: int, tile_h: int, size_px: int, center_y_frac: float
                      ) -> tuple[int, int, int, int] | None:
     """``(x, y, w, h)`` in tile pixels of the far-field crop: ``size_px`` square at the tile's
@@ -180,9 +197,7 @@ class YoloxDetector(Detector):
     name = "yolox"
 
     def __init__(self, path: str, config: DetectorConfig = DetectorConfig()) -> None:
-        over = {f"{role}_classes": names for role, names in YOLOX_ROLES.items()
-                if config.classes_for(role) is None}
-        super().__init__(dataclasses.replace(config, **over) if over else config)
+        super().__init__(config)
         from vcas.detect.onnx import choose_providers
 
         p = Path(path)
@@ -222,6 +237,7 @@ class YoloxDetector(Detector):
         self.device = "cpu" if self.providers == ["CPUExecutionProvider"] else "cuda"
         self._check_layout(config)
         self._grid = yolox_grid(self.size_px)
+        self.config = yolox_class_map(self.class_names, config)
         self.class_roles = resolve_class_roles(self.class_names, self.config,
                                                f"YOLOX model '{p}'")
         self._names = np.array(self.class_names + ("?",), dtype=object)

@@ -413,3 +413,63 @@ def test_detections_outside_every_tile_are_counted_in_the_summary(tmp_path, caps
     out = capsys.readouterr().out
     assert rc == 0
     assert "detector: 10 replayed boxes outside the frame dropped" in out
+
+
+# -- --save-tracks and the risk totals of the summary -----------------------------------------
+TRACK_FIELDS = {"id", "box", "camera_id", "label", "score", "confirmed", "time_since_update",
+                "role", "range_m", "lateral_m", "closing_speed_mps", "ttc_s", "speed_kmh",
+                "brake_light", "in_corridor", "confidence"}
+
+
+def test_save_tracks_logs_every_frame_and_the_summary_counts_the_risk(tmp_path, capsys):
+    """An approaching car (replayed) reaches the brake threshold: the JSON summary's
+    max_confidence / frames_over_threshold / tracks agree with the per-frame log."""
+    v = write_video(tmp_path / "v.mp4", 38, (640, 360))
+    car = _approaching_replay(tmp_path / "car.jsonl", "car")
+    log = tmp_path / "tracks.jsonl"
+    rc, stdout, err = run(["--source", v, "--detector", f"replay:{car}", "--save-tracks",
+                           str(log), "--json", "-q"], capsys)
+    assert rc == 0, err
+    s = json.loads(stdout)
+    recs = [json.loads(x) for x in log.read_text().splitlines()]
+    assert [r["frame_index"] for r in recs] == list(range(38))
+    assert all(r["detected"] and r["valid"] for r in recs)
+    conf = [r["confidence"] for r in recs]
+    assert s["brake_threshold"] == 0.6  # [policy] brake_confidence
+    assert s["max_confidence"] == pytest.approx(max(conf), abs=1e-4) and max(conf) == 1.0
+    assert s["frames_over_threshold"] == sum(c > 0.6 for c in conf) > 0
+    confirmed = {t["id"] for r in recs for t in r["tracks"] if t["confirmed"]}
+    assert s["tracks"] == len(confirmed) == 1
+    rows = [t for r in recs for t in r["tracks"] if t["confirmed"]]
+    assert all(set(t) == TRACK_FIELDS for t in rows)
+    last = recs[-1]
+    (t,) = last["tracks"]
+    assert t["label"] == "car" and t["role"] == "vehicle" and t["in_corridor"] is True
+    assert last["target_track_id"] == t["id"] and t["confidence"] > 0.6
+    assert 0 < t["range_m"] < 20 and t["closing_speed_mps"] > 5 and 0 < t["ttc_s"] < 3
+    x1, y1, x2, y2 = t["box"]
+    assert 0 <= x1 < x2 <= 640 and 0 <= y1 < y2 <= 360
+    # the tentative first frames carry no motion yet, and say so
+    first = recs[0]["tracks"][0]
+    assert first["confirmed"] is False and first["range_m"] is None and first["confidence"] == 0
+
+
+def test_text_summary_has_the_risk_line(tmp_path, capsys):
+    v = write_video(tmp_path / "v.mp4", 4, (640, 360))
+    rc, stdout, _ = run(["--source", v, "-q"], capsys)
+    assert rc == 0
+    assert ("risk: max confidence 0.00, 0 frame(s) over the brake threshold 0.60, 0 invalid, "
+            "0 confirmed track(s)") in stdout
+    rc, stdout, _ = run(["--source", v, "-q", "--no-risk", "--json"], capsys)
+    assert rc == 0 and "max_confidence" not in json.loads(stdout)  # no risk stage, no totals
+
+
+def test_save_tracks_mistakes_are_one_line(tmp_path, capsys):
+    v = write_video(tmp_path / "v.mp4", 3, (640, 360))
+    for argv, msg in ((["--no-risk", "--save-tracks", str(tmp_path / "t.jsonl")],
+                       "--save-tracks needs tracking and risk"),
+                      (["--save-tracks", str(tmp_path / "no" / "t.jsonl")],
+                       "cannot write tracks to")):
+        rc, _, err = run(["--source", v, "-q", *argv], capsys)
+        lines = [ln for ln in err.splitlines() if ln.strip()]
+        assert rc == 2 and len(lines) == 1 and msg in lines[0], err

@@ -218,6 +218,11 @@ class YoloxDetector(Detector):
             so.intra_op_num_threads = config.threads
         providers = choose_providers(ort.get_available_providers(), config.onnx_providers,
                                      config.device)
+        if providers == ["CPUExecutionProvider"]:
+            # no busy-waiting worker threads between runs: they would spin on the cores that
+            # tracking, overlay and the other tiles' preprocessing need (measured on the loaded
+            # 2-core machine: 2 threads 124-155 ms per 416 input spinning, 72-75 ms not)
+            so.add_session_config_entry("session.intra_op.allow_spinning", "0")
         opts = []
         for prov in providers:
             if prov == "TensorrtExecutionProvider":

@@ -158,12 +158,39 @@ def run_clip(out_dir: Path, every: int = 1, far_field: bool = False, model: Path
     return read_tracks(tracks), json.loads(p.stdout)
 
 
+def save_frame_png(path: Path, frame_index: int, model: Path = MODEL, video: Path = VIDEO,
+                   far_field: bool = False) -> Path:
+    """The driver display of one frame of the every-frame run as a PNG (the README's picture):
+    the same build_pipeline as ``vcas run``, drawn in memory (no video codec in between)."""
+    import cv2
+
+    from vcas.cli import build_parser
+    from vcas.cli.run import backend_factory, build_pipeline
+    from vcas.config import load_app_config
+
+    argv = ["run", "--source", str(video), "--detector", f"yolox:{model}", "-q"]
+    args = build_parser().parse_args(argv + (["--far-field"] if far_field else []))
+    app = load_app_config(None)
+    with build_pipeline(args, app, backend=backend_factory(args, app)) as ctx:
+        ctx.pipeline.draw = True
+        ctx.pipeline.status_text = False
+        for _ in range(frame_index + 1):
+            fr = ctx.pipeline.step()
+            if fr is None:
+                raise RuntimeError(f"the clip has no frame {frame_index}")
+        cv2.imwrite(str(path), fr.image, [cv2.IMWRITE_PNG_COMPRESSION, 9])
+    return path
+
+
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--every", type=int, default=2, help="also run with --every N (1: skip)")
     ap.add_argument("--far-field", action="store_true", help="pass --far-field to vcas run")
     ap.add_argument("--model", type=Path, default=MODEL, help="YOLOX ONNX file")
     ap.add_argument("--video", type=Path, default=VIDEO, help="the dashcam clip")
+    ap.add_argument("--png", type=Path, default=None, metavar="FILE",
+                    help="also save the annotated frame --png-frame of the every-frame run")
+    ap.add_argument("--png-frame", type=int, default=20, metavar="K", help="frame for --png")
     args = ap.parse_args(argv)
     if not args.video.is_file() or not args.model.is_file():
         print(f"bench/dashcam.py: error: needs {args.video} and {args.model} (../shared)",
@@ -181,6 +208,9 @@ def main(argv=None) -> int:
             result[f"every_{args.every}"] = dict(
                 score(recs, size, thr), summary_tracks=summary.get("tracks"),
                 box_error_vs_every_1=compare(ref, recs, size))
+    if args.png is not None:
+        result["png"] = str(save_frame_png(args.png, args.png_frame, args.model, args.video,
+                                           args.far_field))
     print(json.dumps(result, indent=2))
     for key in [k for k in result if k.startswith("every_")]:
         r = result[key]

@@ -376,3 +376,13 @@ def test_cpu_provider_and_explicit_providers(tmp_path):
     assert det.providers == ["CPUExecutionProvider"] and det.device == "cpu"
     with pytest.raises(UserError, match="not available"):
         make_detector(f"yolox:{m}", DetectorConfig(onnx_providers=("NoSuchExecutionProvider",)))
+
+
+def test_doctor_knows_the_yolox_spec(tmp_path):
+    from vcas.cli.doctor import check_model
+
+    r = check_model(DetectorConfig(spec=f"yolox:{tmp_path / 'missing.onnx'}"))
+    assert r.status == "FAIL" and "yolox file" in r.detail and "not found" in r.detail
+    m = constant_model(tmp_path / "c.onnx", rows_with())
+    r = check_model(DetectorConfig(spec=f"yolox:{m}"))
+    assert r.status == "OK" and r.detail.startswith("yolox ")

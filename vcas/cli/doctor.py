@@ -299,12 +299,12 @@ def check_model(det_cfg) -> CheckResult:
             return fail(name, f"{p} has config.json but no weights (*.safetensors)",
                         "copy model.safetensors from the training run")
         return ok(name, f"rtdetr {p} (config.json, {', '.join(sorted(weights))})")
-    if kind in ("onnx", "replay"):
+    if kind in ("onnx", "yolox", "replay"):
         if not p.is_file():
             return fail(name, f"{kind} file {p} not found",
                         "export the model (README section 'Deploy to a Jetson') or fix [detector] spec")
         return ok(name, f"{kind} {p} ({p.stat().st_size / 1e6:.1f} MB)")
-    return fail(name, f"unknown detector spec '{spec}'", "use rtdetr:DIR, onnx:FILE, replay:FILE or none")
+    return fail(name, f"unknown detector spec '{spec}'", "use rtdetr:DIR, onnx:FILE, yolox:FILE, replay:FILE or none")
 
 
 def check_cuda(m: Machine) -> CheckResult:

@@ -386,3 +386,20 @@ def test_doctor_knows_the_yolox_spec(tmp_path):
     m = constant_model(tmp_path / "c.onnx", rows_with())
     r = check_model(DetectorConfig(spec=f"yolox:{m}"))
     assert r.status == "OK" and r.detail.startswith("yolox ")
+
+
+def test_far_field_part_of_a_near_object_is_dropped(tmp_path):
+    # tile 160x90, full tile r = 0.4, far field the 64x64 crop at (48, 13), r = 1.
+    # A, a big car at model 8..40: full tile (20..100, 20..90 clipped); in the far field
+    # (56..88, 21..53), inside the full-tile box: a part of it, dropped.
+    # B, model (20..30, 20..40): far field (68..78, 33..53), inside A: a fragment, dropped.
+    # C, a distant car at model (50..54, 4..8): far field (98..102, 17..21), outside A: kept.
+    rows = rows_with((16, 24.0, 24.0, 32.0, 32.0, 2, 1.0, 0.9),
+                     (8, 25.0, 30.0, 10.0, 20.0, 2, 1.0, 0.7),
+                     (8, 52.0, 6.0, 4.0, 4.0, 2, 1.0, 0.6))
+    m = constant_model(tmp_path / "c.onnx", rows)
+    d = make_detector(f"yolox:{m}", DetectorConfig(far_field=True)).detect(frame3())
+    got = sorted(tuple(round(float(v), 1) for v in b) for b in d.xyxy[d.camera_id == 0])
+    # full tile: A, B (50..75, 50..90) and C (125..135, 10..20); far field: only C
+    assert got == [(20.0, 20.0, 100.0, 90.0), (50.0, 50.0, 75.0, 90.0),
+                   (98.0, 17.0, 102.0, 21.0), (125.0, 10.0, 135.0, 20.0)]

@@ -20,9 +20,11 @@ as one), the boxes mapped back into the stitched frame. Optional far field
 (``[detector] far_field = true``): a second input per camera, the region around the horizon
 (row ``far_field_center_y_frac`` of the tile) at the tile's own pixel scale (S wide, as tall as
 fits), where a distant car is 1/r times larger than in the full-tile input (1.54x for a 640x360
-tile into 416). Its boxes are merged with the full tile's; a far-field box cut by the crop's
-edge (inside the tile) is dropped (the full-tile input sees that object whole) and duplicates
-are suppressed by the same class-aware NMS.
+tile into 416). Its boxes are merged with the full tile's: a far-field box cut by the crop's
+edge (inside the tile) is dropped (the full-tile input sees that object whole), so is one lying
+mostly (>= 60 % of its area, :data:`FAR_INSIDE`) inside a full-tile box (a part of that object:
+a car cut by the crop, seen as a smaller car), and duplicates are suppressed by the same
+class-aware NMS (the higher score stays).
 
 Classes: the 80 COCO names (a model with another class count needs ``[detector] class_names``).
 Roles when the config leaves the lists unset: car, truck, bus, motorcycle -> vehicle; person,
@@ -189,6 +191,34 @@ def far_field_region(tile_w: int, tile_h: int, size_px: int, center_y_frac: floa
     y = int(round(center_y_frac * tile_h - h / 2))
     y = min(max(y, 0), tile_h - h)
     return x, y, w, h
+
+
+#: a far-field box with this share of its area inside a full-tile box (any class) is a part of
+#: that object (a wheel, a car cut by the crop seen as a smaller car) and is dropped
+FAR_INSIDE = 0.6
+
+
+def _outside(piece, near_xyxy: np.ndarray, share: float):
+    """``piece`` (scores, labels, xyxy, far) without the boxes of which at least ``share`` of
+    the area lies inside one of ``near_xyxy``."""
+    sc, lb, bx, far = piece
+    if not len(sc):
+        return piece
+    ix1 = np.maximum(bx[:, None, 0], near_xyxy[None, :, 0])
+    iy1 = np.maximum(bx[:, None, 1], near_xyxy[None, :, 1])
+    ix2 = np.minimum(bx[:, None, 2], near_xyxy[None, :, 2])
+    iy2 = np.minimum(bx[:, None, 3], near_xyxy[None, :, 3])
+    inter = np.maximum(ix2 - ix1, 0) * np.maximum(iy2 - iy1, 0)
+    area = np.maximum((bx[:, 2] - bx[:, 0]) * (bx[:, 3] - bx[:, 1]), 1e-9)
+    keep = ~((inter / area[:, None]) >= share).any(1)
+    # an exact duplicate (IoU ~1) is left to the NMS, which keeps the better score
+    same = np.zeros(len(sc), bool)
+    if len(near_xyxy):
+        a_near = (near_xyxy[:, 2] - near_xyxy[:, 0]) * (near_xyxy[:, 3] - near_xyxy[:, 1])
+        iou = inter / np.maximum(area[:, None] + a_near[None, :] - inter, 1e-9)
+        same = (iou > NMS_IOU).any(1)
+    keep |= same
+    return sc[keep], lb[keep], bx[keep], far
 
 
 class YoloxDetector(Detector):
@@ -388,9 +418,14 @@ class YoloxDetector(Detector):
             bx = bx.copy()
             bx[:, 0::2] = np.clip(bx[:, 0::2], 0, w) + x
             bx[:, 1::2] = np.clip(bx[:, 1::2], 0, h) + y
-            per_cam.setdefault(cam, []).append((sc, lb, bx))
+            per_cam.setdefault(cam, []).append((sc, lb, bx, far))
         parts = []
         for cam, pieces in per_cam.items():
+            near = [p[2] for p in pieces if not p[3]]
+            near_bx = np.concatenate(near).reshape(-1, 4) if near else np.zeros((0, 4))
+            if len(near_bx):  # a far-field box lying inside a full-tile box is a part of it
+                pieces = [(p[0], p[1], p[2], p[3]) if not p[3] else
+                          _outside(p, near_bx, FAR_INSIDE) for p in pieces]
             sc = np.concatenate([p[0] for p in pieces])
             lb = np.concatenate([p[1] for p in pieces])
             bx = np.concatenate([p[2] for p in pieces]).reshape(-1, 4)

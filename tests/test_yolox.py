@@ -403,3 +403,12 @@ def test_far_field_part_of_a_near_object_is_dropped(tmp_path):
     # full tile: A, B (50..75, 50..90) and C (125..135, 10..20); far field: only C
     assert got == [(20.0, 20.0, 100.0, 90.0), (50.0, 50.0, 75.0, 90.0),
                    (98.0, 17.0, 102.0, 21.0), (125.0, 10.0, 135.0, 20.0)]
+
+
+def test_a_dynamic_input_size_needs_input_size_px(tmp_path):
+    m = constant_model(tmp_path / "d.onnx", rows_with(), input_shape=(1, 3, "h", "w"),
+                       out_shape=(1, "a", 85))
+    with pytest.raises(UserError, match="dynamic input size.*input_size_px"):
+        make_detector(f"yolox:{m}")
+    det = make_detector(f"yolox:{m}", DetectorConfig(input_size_px=64))
+    assert det.size_px == 64 and len(det.detect(frame3())) == 0

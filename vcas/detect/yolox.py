@@ -292,9 +292,11 @@ class YoloxDetector(Detector):
         b, c, h, w = inp.shape
         if isinstance(c, int) and c != 3:
             raise bad
-        size = h if isinstance(h, int) and h == w else config.input_size_px
-        if not (isinstance(h, int) or isinstance(w, int)) and config.input_size_px:
-            size = config.input_size_px
+        dynamic = not isinstance(h, int) and not isinstance(w, int)
+        if dynamic and not config.input_size_px:
+            raise UserError(f"detector: '{self.path}' has a dynamic input size {list(inp.shape)}; "
+                            "set [detector] input_size_px (a multiple of 32, e.g. 416)")
+        size = config.input_size_px if dynamic else (h if h == w else 0)
         if not isinstance(size, int) or size <= 0 or size % 32:
             raise bad
         if config.input_size_px and config.input_size_px != size:

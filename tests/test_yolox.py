@@ -412,3 +412,32 @@ def test_a_dynamic_input_size_needs_input_size_px(tmp_path):
         make_detector(f"yolox:{m}")
     det = make_detector(f"yolox:{m}", DetectorConfig(input_size_px=64))
     assert det.size_px == 64 and len(det.detect(frame3())) == 0
+
+
+def test_a_dynamic_batch_runs_the_tiles_as_one_batch(tmp_path):
+    onnx = pytest.importorskip("onnx")
+    from onnx import TensorProto, helper, numpy_helper
+
+    rows = rows_with((8, 20.0, 20.0, 8.0, 8.0, 2, 1.0, 0.9))[None].astype(np.float32)
+    nodes = [helper.make_node("ReduceMean", ["images"], ["m"], keepdims=1, axes=[1, 2, 3]),
+             helper.make_node("Squeeze", ["m", "ax"], ["m3"]),  # (B, 1, 1)
+             helper.make_node("Mul", ["m3", "zero"], ["z"]),
+             helper.make_node("Add", ["rows", "z"], ["output"])]  # (B, 84, 85)
+    g = helper.make_graph(nodes, "dyn", [helper.make_tensor_value_info(
+        "images", TensorProto.FLOAT, ["batch", 3, SIZE, SIZE])],
+        [helper.make_tensor_value_info("output", TensorProto.FLOAT, ["batch", 84, 85])],
+        initializer=[numpy_helper.from_array(rows, "rows"),
+                     numpy_helper.from_array(np.array(0.0, np.float32), "zero"),
+                     numpy_helper.from_array(np.array([3], np.int64), "ax")])
+    m = helper.make_model(g, opset_imports=[helper.make_opsetid("", 17)])
+    m.ir_version = 8
+    onnx.save(m, str(tmp_path / "dyn.onnx"))
+    det = make_detector(f"yolox:{tmp_path / 'dyn.onnx'}")
+    assert det.fixed_batch is None
+    calls = []
+    run = det.session.run
+    det.session = type("S", (), {"run": lambda self, o, f: calls.append(len(f["images"]))
+                                 or run(o, f)})()
+    d = det.detect(frame3())
+    assert calls == [3]  # one call for the three tiles
+    np.testing.assert_allclose(d.xyxy[:, 0], [40, 200, 360], atol=1e-3)

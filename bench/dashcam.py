@@ -98,7 +98,8 @@ def score(records: list[dict], size_wh: tuple[int, int], brake_threshold: float 
         third = seen[2] if len(seen) >= 3 else None  # the frame of its third detection
         held_id = ids[third] if third is not None and third < len(ids) else None
         held = held_id is not None and all(v == held_id for v in ids[third:])
-        switches = sum(1 for a, b in zip(ids, ids[1:]) if a is not None and b is not None and a != b)
+        switches = sum(1 for a, b in zip(ids, ids[1:])
+                       if a is not None and b is not None and a != b)
         cars[name] = {"detected_frames": int(sum(m["detected"])), "frames": len(ids),
                       "tracked_frames": int(sum(v is not None for v in ids)),
                       "third_detection_frame": third,

@@ -61,7 +61,8 @@ def test_letterbox_is_top_left_on_114_keeping_aspect_and_bgr():
     # raw 0..255, no normalisation; a tall image pads on the right instead
     tall, r2 = letterbox(np.full((800, 200, 3), 255, np.uint8), 416)
     assert r2 == pytest.approx(416 / 800)
-    assert (tall[:, :, :round(200 * r2)] == 255).all() and (tall[:, :, round(200 * r2):] == 114).all()
+    nw = round(200 * r2)
+    assert (tall[:, :, :nw] == 255).all() and (tall[:, :, nw:] == 114).all()
 
 
 def test_letterbox_reuses_the_buffer_and_keeps_geometry():

@@ -473,3 +473,10 @@ def test_save_tracks_mistakes_are_one_line(tmp_path, capsys):
         rc, _, err = run(["--source", v, "-q", *argv], capsys)
         lines = [ln for ln in err.splitlines() if ln.strip()]
         assert rc == 2 and len(lines) == 1 and msg in lines[0], err
+
+
+def test_far_field_with_another_detector_is_a_warning(tmp_path, capsys):
+    v = write_video(tmp_path / "v.mp4", 2, (640, 360))
+    rc, _, err = run(["--source", v, "--far-field", "-q", "--no-risk"], capsys)
+    assert rc == 0
+    assert "vcas run: warning: far field is a yolox:FILE option; detector 'none' ignores it" in err

@@ -209,6 +209,9 @@ def build_pipeline(args: argparse.Namespace, app: AppConfig | None = None, *,
         detector = make_detector(spec, det_cfg)
         ctx.detector = detector
         ctx.closers.append(detector.close)
+        if det_cfg.far_field and detector.name != "yolox":
+            log.warning("far field is a yolox:FILE option; detector '%s' ignores it",
+                        detector.name)
         if backend is not None and not hasattr(backend, "update") and callable(backend):
             backend = backend(camera)
         save_tracks = getattr(args, "save_tracks", None)

@@ -12,6 +12,7 @@ from pathlib import Path
 import cantools
 
 from dbc.e2e import ATTRIBUTE, data_id_list
+from dbc.secoc import validate_secoc
 
 __all__ = [
     "DBC_PATH",
@@ -96,3 +97,7 @@ def validate_contract(db, *, source: str = "DBC") -> None:
         if ids is None:  # E2E Profile 2 cannot protect or check the frame without it
             raise ContractError(f"{source}: message {msg_name} has no {ATTRIBUTE} attribute "
                                 f"(16 hex data IDs for E2E Profile 2)")
+    try:  # SecOC: authenticator and sync frames, widths and windows (dbc.secoc)
+        validate_secoc(db)
+    except ValueError as exc:
+        raise ContractError(f"{source}: {exc}") from None

@@ -23,7 +23,7 @@ import pytest
 
 from actuation.can_requester import BrakeRequester
 from actuation.command import BrakeCommand, BrakeReason, RequestMode
-from dbc.e2e import check_crc, protect
+from dbc.e2e import check_crc, data_id_list, protect
 
 REPO = Path(__file__).resolve().parents[1]
 _ids = itertools.count()
@@ -344,7 +344,7 @@ def test_candump_recording_decodes_and_verifies(db, vcan, tmp_path):
     assert "BRAKE_ECU_STATUS(" in res.stdout and "ECU_STATE: ACTIVE" in res.stdout
 
     # every recorded frame of a DBC message: CRC over its data id, counters in sequence
-    by_id = {m.frame_id: m for m in db.messages}
+    by_id = {m.frame_id: m for m in db.messages if data_id_list(m) is not None}  # not SecOC's
     seq: dict[int, list[int]] = {}
     for ln in lines:
         m = CANDUMP_LINE.match(ln)

@@ -7,6 +7,7 @@ import pytest
 from actuation.command import BrakeReason, RequestMode
 from dbc import DBC_PATH, REQUIRED_SIGNALS, ContractError, load_database, validate_contract
 from dbc.e2e import data_id_list
+from dbc.secoc import secoc_layouts
 from vcas.types import RiskReason
 
 
@@ -58,7 +59,7 @@ def test_every_signal_has_comment_and_units_where_physical(db):
 
 
 def test_e2e_layout_crc_byte0_counter_low_nibble(db):
-    for m in db.messages:
+    for m in map(db.get_message_by_name, REQUIRED_SIGNALS):  # SecOC frames carry no E2E
         crc, ctr = m.get_signal_by_name("CRC"), m.get_signal_by_name("COUNTER")
         assert (crc.start, crc.length, crc.byte_order) == (0, 8, "little_endian")
         assert (ctr.start, ctr.length, ctr.byte_order) == (8, 4, "little_endian")
@@ -68,7 +69,7 @@ def test_e2e_layout_crc_byte0_counter_low_nibble(db):
 
 def test_data_id_lists_are_unique_across_messages(db):
     seen = set()
-    for m in db.messages:
+    for m in map(db.get_message_by_name, REQUIRED_SIGNALS):
         ids = set(data_id_list(m))
         assert not ids & seen, "a frame of one id must never verify as another"
         seen |= ids
@@ -145,5 +146,6 @@ def test_missing_file(tmp_path):
 
 
 def test_required_signals_cover_all_messages(db):
-    assert set(REQUIRED_SIGNALS) == {m.name for m in db.messages}
+    secoc = {n for lay in secoc_layouts(db).values() for n in (lay.auth_name, lay.sync_name)}
+    assert set(REQUIRED_SIGNALS) | secoc == {m.name for m in db.messages}
     validate_contract(db)

@@ -122,8 +122,18 @@ class CanConfig:
     # > 0: run the cyclic send threads SCHED_FIFO at this priority (Linux; needs root or
     # CAP_SYS_NICE, else one warning and normal scheduling). 0 = normal scheduling.
     rt_priority: int = 0
+    # SecOC (dbc/secoc.py): true -> every VCAS_BRAKE_REQUEST is followed by its authenticator
+    # frame and the sync frame goes out at start and every second. Needs secoc_key_file.
+    secoc: bool = False
+    secoc_key_file: str | None = None  # written by `vcas keys new` (gateway.key), mode 0600
+    # freshness store (dbc/freshness.py); None -> memory only: values repeat after a restart
+    secoc_freshness_file: str | None = None
 
     def __post_init__(self) -> None:
+        if not isinstance(self.secoc, bool):
+            raise ValueError(f"secoc must be true or false, got {self.secoc!r}")
+        if self.secoc and not self.secoc_key_file:
+            raise ValueError("secoc = true needs secoc_key_file (vcas keys new --out-dir DIR)")
         for name in ("request_period_s", "heartbeat_period_s", "ecu_timeout_s", "send_timeout_s"):
             value = getattr(self, name)
             if isinstance(value, bool) or not isinstance(value, (int, float)) \

@@ -21,6 +21,7 @@ COMMANDS: dict[str, str] = {
     "hil": "vcas.cli.hil",
     "trace": "vcas.cli.trace",
     "config": "vcas.cli.config",
+    "keys": "vcas.cli.keys",
 }
 
 

@@ -212,6 +212,22 @@ def check_dbc(can_cfg) -> CheckResult:
     return ok("dbc", f"{path} ({len(db.messages)} messages, contract and E2E attributes present)")
 
 
+def check_secoc_key(can_cfg) -> CheckResult:
+    """[can] secoc_key_file: a key file readable by its owner only (dbc.secoc.load_key_file)."""
+    path = getattr(can_cfg, "secoc_key_file", None)
+    if not path:
+        return skip("secoc", "no [can] secoc_key_file (SecOC off)")
+    from dbc.secoc import KeyFileError, load_key_file
+
+    try:
+        ring = load_key_file(path)
+    except KeyFileError as exc:
+        return fail("secoc", str(exc).splitlines()[0],
+                    f"chmod 600 {path} (owner = the vcas user), or provision a pair with "
+                    f"`vcas keys new --out-dir DIR`")
+    return ok("secoc", f"{path} (key id {ring.current.key_id}, mode 0600)")
+
+
 def _open_camera(factory, arg, timeout_s: float) -> tuple[str, str]:
     """('ok', 'WxH') | ('fail', why), never blocking longer than ``timeout_s``."""
     result: list[tuple[str, str]] = []
@@ -380,11 +396,12 @@ def run_checks(config_path: str | None, machine: Machine = Machine()) -> list[Ch
         lambda: needs("pwm", check_pwm, machine),
         lambda: needs("can", check_can, machine),
         lambda: needs("can", check_dbc),
+        lambda: needs("can", check_secoc_key),
         lambda: needs("cameras", check_cameras, machine),
         lambda: needs("detector", check_model),
         lambda: [check_cuda(machine)],
     ]
-    names = ("gpio", "pwm", "can", "dbc", "cameras", "model", "cuda")
+    names = ("gpio", "pwm", "can", "dbc", "secoc", "cameras", "model", "cuda")
     for name, step in zip(names, steps):
         try:
             results.extend(step())

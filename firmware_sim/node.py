@@ -41,8 +41,10 @@ class EcuNode:
 
     def __init__(self, bus: can.BusABC, ecu: BrakeEcu | None = None,
                  clock: Callable[[], float] = time.monotonic, *,
-                 max_rx_per_tick: int = 4096) -> None:
+                 max_rx_per_tick: int = 4096,
+                 rx_filter: Callable[[float, list[Frame]], list[Frame]] | None = None) -> None:
         self.bus = bus
+        self.rx_filter = rx_filter  # e.g. firmware_sim.secoc_rx.EcuSecOC: frames the core may see
         self.ecu = ecu if ecu is not None else BrakeEcu()
         self.clock = clock
         self.period_s = self.ecu.status_period_s
@@ -85,6 +87,8 @@ class EcuNode:
         """
         now = self.clock() if now_s is None else float(now_s)
         frames = self._drain(bus_timestamps)
+        if self.rx_filter is not None:
+            frames = self.rx_filter(now, frames)
         tx = self.ecu.step(now, frames)
         self.stats["ticks"] += 1
         self._log_changes(now)

@@ -376,6 +376,8 @@ class _CyclicFrame:
         # periodic scheduling: our own grid (perf_counter), see pace()
         self.next_due_s: float | None = None
         self.skipped = 0
+        self.secoc = None  # actuation.secoc_tx.GatewaySecOC when [can] secoc = true
+        self.secoc_after: list[can.Message] = []  # sent by _SendGate right after the frame
 
     def pace(self, now: float) -> None:
         """Keep the cyclic thread on the DBC cycle time: no catch-up bursts.
@@ -421,11 +423,12 @@ class _SendGate:
     from another thread can never overtake a cyclic frame that already holds an older counter.
     """
 
-    __slots__ = ("_bus_lock", "_frame")
+    __slots__ = ("_bus_lock", "_frame", "_bus")
 
-    def __init__(self, bus_lock, frame: _CyclicFrame) -> None:
+    def __init__(self, bus_lock, frame: _CyclicFrame, bus=None) -> None:
         self._bus_lock = bus_lock
         self._frame = frame
+        self._bus = bus  # SecOC: the authenticator frames follow under the same lock
 
     def __enter__(self):
         self._bus_lock.acquire()
@@ -435,6 +438,9 @@ class _SendGate:
         try:
             if exc_type is None:
                 self._frame.sent += 1
+                after, self._frame.secoc_after = self._frame.secoc_after, []
+                for m in after:
+                    self._bus.send(m)
         finally:
             self._bus_lock.release()
             self._frame.lock.release()
@@ -487,6 +493,10 @@ class BrakeRequester(can.Listener):
         self._hb = _CyclicFrame(hb, config.heartbeat_period_s,
                                 _encode_plain(db, HEARTBEAT, heartbeat_signals(db, self._heartbeat)))
         self._frames = (self._request, self._hb)
+        if config.secoc:  # SecOC authenticator frames in every request send path
+            from actuation.secoc_tx import GatewaySecOC
+
+            self._request.secoc = GatewaySecOC.from_config(db, config)
 
         self._status_msg = st
         self._status_id = (st.frame_id, st.is_extended_frame)
@@ -551,6 +561,11 @@ class BrakeRequester(can.Listener):
                     frame.payload = self._release_payload() if frame is self._request else frame.payload
                 msg.data[:] = frame.next_data()
                 msg.timestamp = time.time()
+                if frame.secoc is not None:
+                    before, frame.secoc_after = frame.secoc.split(
+                        msg.arbitration_id, bytes(msg.data), self._now(None), msg.timestamp)
+                    for m in before:
+                        self._send(frame, m, secoc=False)
             except BaseException:
                 frame.lock.release()
                 raise
@@ -566,7 +581,7 @@ class BrakeRequester(can.Listener):
                                           modifier_callback=modifier)
         bus_lock = getattr(task, "send_lock", None)
         if bus_lock is not None and hasattr(task, "thread"):
-            task.send_lock = _SendGate(bus_lock, frame)
+            task.send_lock = _SendGate(bus_lock, frame, self.bus)
             frame.send_lock = bus_lock
             frame.gated = True
         else:  # pragma: no cover - a backend with its own modifier-capable scheduler
@@ -834,15 +849,24 @@ class BrakeRequester(can.Listener):
         """msg.timestamp for a frame sent outside the cyclic thread."""
         return self._now(None) if self.scheduling == "manual" else time.time()
 
-    def _send(self, frame: _CyclicFrame, msg: can.Message) -> None:
-        """bus.send under the bus's cyclic-send lock. Caller holds ``frame.lock``."""
+    def _send(self, frame: _CyclicFrame, msg: can.Message, *, secoc: bool = True) -> None:
+        """bus.send under the bus's cyclic-send lock. Caller holds ``frame.lock``. With SecOC,
+        the sync frames (when due) go first and the authenticator right after, same lock."""
+        before: list[can.Message] = []
+        after: list[can.Message] = []
+        if secoc and frame.secoc is not None:
+            before, after = frame.secoc.split(msg.arbitration_id, bytes(msg.data),
+                                              self._now(None), msg.timestamp)
         lock = frame.send_lock
         if lock is None:
-            self.bus.send(msg, timeout=self.config.send_timeout_s)
+            for m in (*before, msg, *after):
+                self.bus.send(m, timeout=self.config.send_timeout_s)
         else:
             with lock:
-                self.bus.send(msg, timeout=self.config.send_timeout_s)
-        frame.sent += 1
+                for m in (*before, msg, *after):
+                    self.bus.send(m, timeout=self.config.send_timeout_s)
+        if secoc:
+            frame.sent += 1
 
     def _set_realtime(self, frame: _CyclicFrame) -> None:
         prio = self.config.rt_priority

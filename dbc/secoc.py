@@ -84,10 +84,51 @@ class SecOCLayout:
     pair_timeout_s: float
     auth_message: object       # cantools Message of the authenticator frame
     sync_message: object
+    auth_fields: RawFields     # FRESHNESS, KEY_ID, MAC of the authenticator frame
+    sync_fields: RawFields     # FRESHNESS of the sync frame
 
     @property
     def freshness_max(self) -> int:
         return (1 << self.freshness_bits) - 1
+
+
+class RawFields:
+    """Pack and unpack unsigned raw signals of one 8-byte frame without cantools' per-call
+    overhead (the authenticator is on the 10 ms path of both ends). Bit positions come from the
+    DBC signals (Intel and Motorola numbering); tests check it against cantools encode/decode."""
+
+    __slots__ = ("length", "_fields")
+
+    def __init__(self, message, names) -> None:
+        self.length = message.length
+        bits = 8 * message.length
+        fields = {}
+        for n in names:
+            sig = message.get_signal_by_name(n)
+            if sig.is_signed or sig.scale != 1 or sig.offset != 0:
+                raise ValueError(f"{message.name}.{n} must be an unsigned raw value (scale 1)")
+            if sig.byte_order == "little_endian":  # bit i of the little-endian frame integer
+                fields[n] = (True, sig.start, (1 << sig.length) - 1)
+            else:  # DBC start bit = the MSB; count from the MSB of the big-endian integer
+                msb = (sig.start // 8) * 8 + (7 - sig.start % 8)
+                fields[n] = (False, bits - msb - sig.length, (1 << sig.length) - 1)
+        self._fields = fields
+
+    def pack(self, values: dict[str, int]) -> bytes:
+        le = be = 0
+        for n, v in values.items():
+            little, shift, mask = self._fields[n]
+            if little:
+                le |= (v & mask) << shift
+            else:
+                be |= (v & mask) << shift
+        return (int.from_bytes(le.to_bytes(self.length, "little"), "big") | be).to_bytes(
+            self.length, "big")
+
+    def unpack(self, data: bytes) -> dict[str, int]:
+        le, be = int.from_bytes(data, "little"), int.from_bytes(data, "big")
+        return {n: ((le if little else be) >> shift) & mask
+                for n, (little, shift, mask) in self._fields.items()}
 
 
 def _attr(message, name):
@@ -153,7 +194,8 @@ def _build_layouts(db) -> dict[str, SecOCLayout]:
             auth_frame_id=auth.frame_id, sync_name=sync.name, sync_frame_id=sync.frame_id,
             sync_data_id=int(sync_id), freshness_bits=fv_bits, freshness_tx_bits=fv_tx,
             key_id_bits=sig["KEY_ID"].length, mac_tx_bits=mac_tx, acceptance_window=window,
-            pair_timeout_s=pair_ms / 1000.0, auth_message=auth, sync_message=sync)
+            pair_timeout_s=pair_ms / 1000.0, auth_message=auth, sync_message=sync,
+            auth_fields=RawFields(auth, AUTH_SIGNALS), sync_fields=RawFields(sync, ("FRESHNESS",)))
     return out
 
 
@@ -190,12 +232,19 @@ def authenticator_input(data_id: int, payload: bytes, freshness: int, freshness_
     return (value << pad).to_bytes((total + pad) // 8, "big")
 
 
+_CMAC = None  # (CMAC, AES) from cryptography, imported on first use (DBC loading needs neither)
+
+
 def cmac_aes128(key: bytes, data: bytes) -> bytes:
     """Full 16-byte CMAC-AES-128 (RFC 4493) of ``data`` (``cryptography``)."""
-    from cryptography.hazmat.primitives import cmac
-    from cryptography.hazmat.primitives.ciphers import algorithms
+    global _CMAC
+    if _CMAC is None:
+        from cryptography.hazmat.primitives.ciphers.algorithms import AES
+        from cryptography.hazmat.primitives.cmac import CMAC
 
-    c = cmac.CMAC(algorithms.AES(key))
+        _CMAC = (CMAC, AES)
+    cmac_cls, aes = _CMAC
+    c = cmac_cls(aes(key))
     c.update(data)
     return c.finalize()
 

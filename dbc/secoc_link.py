@@ -70,15 +70,13 @@ class SecOCTransmitter:
     def _auth(self, lay: SecOCLayout, data_id: int, payload: bytes, fv: int) -> bytes:
         key = self.keys.current
         mac = truncated_mac(key.key, data_id, payload, fv, lay.freshness_bits, lay.mac_tx_bits)
-        return lay.auth_message.encode(
-            {"FRESHNESS": fv & ((1 << lay.freshness_tx_bits) - 1), "KEY_ID": key.key_id,
-             "MAC": mac}, scaling=False, strict=False)
+        return lay.auth_fields.pack({"FRESHNESS": fv, "KEY_ID": key.key_id, "MAC": mac})
 
     def sync_frames(self, name: str) -> list[tuple[int, bytes]]:
         """``[(sync id, sync), (auth id, auth)]`` announcing the next full freshness value."""
         lay = self.layouts[name]
         fv = self.fvm.next_tx(name, lay.freshness_max)
-        sync = lay.sync_message.encode({"FRESHNESS": fv}, scaling=False, strict=False)
+        sync = lay.sync_fields.pack({"FRESHNESS": fv})
         return [(lay.sync_frame_id, sync),
                 (lay.auth_frame_id, self._auth(lay, lay.sync_data_id, sync, fv))]
 
@@ -128,7 +126,9 @@ class SecOCReceiver:
         self._by_sync = {lay.sync_frame_id: lay for lay in self.layouts.values()}
         self._by_auth = {lay.auth_frame_id: lay for lay in self.layouts.values()}
         self._held: dict[str, deque[_Held]] = {n: deque() for n in self.layouts}
+        # values accepted lately: a frame verifying at one of them is a replay, else stale
         self._accepted: dict[str, deque[int]] = {n: deque(maxlen=history) for n in self.layouts}
+        self._accepted_set: dict[str, set[int]] = {n: set() for n in self.layouts}
         self.counts: dict[str, int] = dict.fromkeys(("accepted", "synced") + KINDS, 0)
         self.last_rejection: str | None = None
 
@@ -177,8 +177,8 @@ class SecOCReceiver:
         return truncated_mac(key, data_id, h.data, fv, lay.freshness_bits, lay.mac_tx_bits)
 
     def _verify(self, lay: SecOCLayout, auth: bytes, now_s: float, ts: float | None):
-        fields = lay.auth_message.decode(auth, decode_choices=False, scaling=False)
-        t, key_id, mac = int(fields["FRESHNESS"]), int(fields["KEY_ID"]), int(fields["MAC"])
+        fields = lay.auth_fields.unpack(auth)
+        t, key_id, mac = fields["FRESHNESS"], fields["KEY_ID"], fields["MAC"]
         key = self.keys.accepted(self.wall_clock()).get(key_id)
         if key is None:
             self._reject("wrong_key")
@@ -194,12 +194,12 @@ class SecOCReceiver:
         mod = 1 << lay.freshness_tx_bits
         for h in cands:
             if h.sync:
-                fv = int(lay.sync_message.decode(h.data, scaling=False)["FRESHNESS"])
+                fv = lay.sync_fields.unpack(h.data)["FRESHNESS"]
                 if fv % mod != t or self._mac(key, lay, h, fv) != mac:
                     continue
                 held.remove(h)
                 if last is not None and fv <= last:
-                    self._reject("replayed" if fv in self._accepted[lay.name] else "stale")
+                    self._reject("replayed" if fv in self._accepted_set[lay.name] else "stale")
                     return None
                 self._accept(lay, fv)
                 self.counts["synced"] += 1
@@ -220,7 +220,11 @@ class SecOCReceiver:
 
     def _accept(self, lay: SecOCLayout, fv: int) -> None:
         self.fvm.accept_rx(lay.name, fv)
-        self._accepted[lay.name].append(fv)
+        hist, seen = self._accepted[lay.name], self._accepted_set[lay.name]
+        if len(hist) == hist.maxlen:
+            seen.discard(hist[0])
+        hist.append(fv)
+        seen.add(fv)
 
     def _classify(self, lay, key, cands, t, mac, last) -> tuple[str, _Held | None]:
         """Why no held frame verified, and the held frame the MAC does belong to, if any (only
@@ -232,12 +236,10 @@ class SecOCReceiver:
             return "unsynced", None
         mod = 1 << lay.freshness_tx_bits
         fv_next = reconstruct(t, lay.freshness_tx_bits, last)
+        past = fv_next - mod  # the latest value at or below the last accepted with these bits
         for h in data:
-            for fv in reversed(self._accepted[lay.name]):
-                if fv % mod == t and self._mac(key, lay, h, fv) == mac:
-                    return "replayed", h
-            if fv_next - mod >= 0 and self._mac(key, lay, h, fv_next - mod) == mac:
-                return "stale", h
+            if past >= 0 and self._mac(key, lay, h, past) == mac:
+                return ("replayed" if past in self._accepted_set[lay.name] else "stale"), h
             if fv_next - last > lay.acceptance_window and self._mac(key, lay, h, fv_next) == mac:
                 return "out_of_window", h
         return "forged", None

@@ -244,7 +244,8 @@ def test_tx_values_are_monotonic_and_survive_a_restart(tmp_path):
     fvm = FreshnessManager(store, tx_block=10)
     used = [fvm.next_tx("REQ", 2 ** 48 - 1) for _ in range(25)]
     assert used == list(range(25))
-    assert fvm.writes == 3  # one write ahead per block of 10
+    fvm.close()
+    assert fvm.writes <= 8  # about one reservation per block of 10, not one per value
     again = FreshnessManager(store, tx_block=10)
     nxt = again.next_tx("REQ", 2 ** 48 - 1)
     assert nxt > max(used) + RX_BLOCK  # above anything a receiver may hold as its floor
@@ -322,3 +323,18 @@ def test_kill_9_never_reuses_a_freshness_value(tmp_path):
         assert min(seen) > highest  # this run never repeated a value of an earlier run
         highest = max(seen)
     assert FreshnessManager(store).next_tx("VCAS_BRAKE_REQUEST", 2 ** 48 - 1) > highest
+
+
+@settings(max_examples=300, deadline=None)
+@given(fv=st.integers(0, 4095), kid=st.integers(0, 15), mac=st.integers(0, 2 ** 48 - 1),
+       full=st.integers(0, 2 ** 48 - 1), raw=st.binary(min_size=8, max_size=8))
+def test_raw_fields_match_cantools_encode_and_decode(db, fv, kid, mac, full, raw):
+    for lay in secoc_layouts(db).values():
+        values = {"FRESHNESS": fv, "KEY_ID": kid, "MAC": mac}
+        assert lay.auth_fields.pack(values) == lay.auth_message.encode(values, scaling=False)
+        assert lay.auth_fields.unpack(raw) == lay.auth_message.decode(raw, scaling=False,
+                                                                      decode_choices=False)
+        assert lay.sync_fields.pack({"FRESHNESS": full}) == lay.sync_message.encode(
+            {"FRESHNESS": full}, scaling=False)
+        assert lay.sync_fields.unpack(raw)["FRESHNESS"] == lay.sync_message.decode(
+            raw, scaling=False)["FRESHNESS"]

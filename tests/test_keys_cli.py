@@ -101,7 +101,7 @@ def test_doctor_fails_on_a_world_readable_key_and_passes_on_0600(tmp_path):
     key.chmod(0o604)
     r = check_secoc_key(cfg)
     assert r.status == "FAIL" and "accessible by group or others" in r.detail
-    assert "chmod 600" in r.fix
+    assert "chmod 600" in r.detail and "vcas keys new" in r.fix
     assert check_secoc_key(CanConfig()).status == "SKIP"
 
 

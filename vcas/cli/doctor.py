@@ -223,8 +223,8 @@ def check_secoc_key(can_cfg) -> CheckResult:
         ring = load_key_file(path)
     except KeyFileError as exc:
         return fail("secoc", str(exc).splitlines()[0],
-                    f"chmod 600 {path} (owner = the vcas user), or provision a pair with "
-                    f"`vcas keys new --out-dir DIR`")
+                    "the key must be a file only the vcas user can read; `vcas keys new "
+                    "--out-dir DIR` provisions a new pair")
     return ok("secoc", f"{path} (key id {ring.current.key_id}, mode 0600)")
 
 

@@ -497,6 +497,7 @@ class BrakeRequester(can.Listener):
             from actuation.secoc_tx import GatewaySecOC
 
             self._request.secoc = GatewaySecOC.from_config(db, config)
+        self._secoc_rx_lock = threading.Lock()
 
         self._status_msg = st
         self._status_id = (st.frame_id, st.is_extended_frame)
@@ -758,6 +759,17 @@ class BrakeRequester(can.Listener):
             time.sleep(0.01)
 
     def _receive(self, msg: can.Message, now: float) -> None:
+        secoc = self._request.secoc
+        if secoc is not None and not msg.is_error_frame:
+            # [can] secoc: only authenticated BRAKE_ECU_STATUS frames reach the E2E receiver
+            with self._secoc_rx_lock:
+                msgs = secoc.rx.receive(now, [msg])
+            for m in msgs:
+                self._receive_verified(m, now)
+            return
+        self._receive_verified(msg, now)
+
+    def _receive_verified(self, msg: can.Message, now: float) -> None:
         if msg.is_error_frame or (msg.arbitration_id, msg.is_extended_id) != self._status_id:
             self._counts["other_rx"] += 1
             return
@@ -835,6 +847,9 @@ class BrakeRequester(can.Listener):
         out["skipped"] = {f.name: f.skipped for f in self._frames}
         out["status_e2e"] = e2e
         out["status_e2e_state"] = e2e_state
+        if self._request.secoc is not None:  # [can] secoc: the status frames' SecOC verdicts
+            with self._secoc_rx_lock:
+                out["status_secoc"] = dict(self._request.secoc.rx.counts)
         return out
 
     # -- helpers ---------------------------------------------------------------------------

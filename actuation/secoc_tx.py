@@ -18,22 +18,27 @@ import can
 
 from dbc.freshness import FreshnessError, FreshnessManager
 from dbc.secoc import KeyFileError, KeyRing, load_key_file
-from dbc.secoc_link import SecOCTransmitter
+from dbc.secoc_link import SecOCReceiver, SecOCTransmitter
 from vcas.errors import ConfigError
 
 __all__ = ["GATEWAY_PROTECTED", "GatewaySecOC"]
 
 GATEWAY_PROTECTED = ("VCAS_BRAKE_REQUEST",)
+#: what the gateway monitors and must be able to trust
+GATEWAY_VERIFIED = ("BRAKE_ECU_STATUS",)
 
 
 class GatewaySecOC:
-    """``split(name, payload, now_s) -> (before, after)`` python-can messages for one frame."""
+    """``split(frame_id, payload, now_s) -> (before, after)`` python-can messages for one
+    frame; :attr:`rx` verifies the ECU's status frames (:meth:`SecOCReceiver.receive`)."""
 
     def __init__(self, db, keys: KeyRing, fvm: FreshnessManager | None = None, *,
                  sync_period_s: float = 1.0) -> None:
         self.tx = SecOCTransmitter(db, keys, fvm if fvm is not None else FreshnessManager(),
                                    GATEWAY_PROTECTED, sync_period_s=sync_period_s)
         self.frame_ids = {lay.frame_id: name for name, lay in self.tx.layouts.items()}
+        # the ECU's status, verified over the same freshness store (one store per node)
+        self.rx = SecOCReceiver(db, keys, self.tx.fvm, GATEWAY_VERIFIED)
 
     @classmethod
     def from_config(cls, db, can_cfg) -> "GatewaySecOC":

@@ -42,9 +42,11 @@ class EcuNode:
     def __init__(self, bus: can.BusABC, ecu: BrakeEcu | None = None,
                  clock: Callable[[], float] = time.monotonic, *,
                  max_rx_per_tick: int = 4096,
-                 rx_filter: Callable[[float, list[Frame]], list[Frame]] | None = None) -> None:
+                 rx_filter: Callable[[float, list[Frame]], list[Frame]] | None = None,
+                 tx_filter: Callable[[float, list[Frame]], list[Frame]] | None = None) -> None:
         self.bus = bus
         self.rx_filter = rx_filter  # e.g. firmware_sim.secoc_rx.EcuSecOC: frames the core may see
+        self.tx_filter = tx_filter  # e.g. firmware_sim.secoc_tx.EcuStatusAuth: frames to send
         self.ecu = ecu if ecu is not None else BrakeEcu()
         self.clock = clock
         self.period_s = self.ecu.status_period_s
@@ -90,6 +92,8 @@ class EcuNode:
         if self.rx_filter is not None:
             frames = self.rx_filter(now, frames)
         tx = self.ecu.step(now, frames)
+        if self.tx_filter is not None:
+            tx = self.tx_filter(now, tx)
         self.stats["ticks"] += 1
         self._log_changes(now)
         sent: list[can.Message] = []

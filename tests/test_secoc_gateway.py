@@ -17,6 +17,7 @@ from dbc.secoc_link import SecOCTransmitter
 from firmware_sim import BrakeEcu
 from firmware_sim.node import EcuNode
 from firmware_sim.secoc_rx import EcuSecOC
+from firmware_sim.secoc_tx import ecu_secoc
 from vcas.cli import main
 from vcas.errors import ConfigError
 
@@ -67,8 +68,8 @@ def test_manual_requester_with_secoc_brakes_the_ecu(db, keys, tmp_path, bus_pair
                     secoc_freshness_file=str(tmp_path / "gw-fv.json"))
     req = BrakeRequester(gw_bus, cfg, db=db, scheduling="manual")
     ecu = BrakeEcu(db)
-    node = EcuNode(ecu_bus, ecu, rx_filter=EcuSecOC.from_files(db, ecu_key,
-                                                               tmp_path / "ecu-fv.json"))
+    rx_filter, tx_filter = ecu_secoc(db, ecu_key, tmp_path / "ecu-fv.json")
+    node = EcuNode(ecu_bus, ecu, rx_filter=rx_filter, tx_filter=tx_filter)
     # the vehicle gateway (ecu.key) sends authenticated dynamics so the ECU arms
     vehicle = SecOCTransmitter(db, load_key_file(ecu_key), FreshnessManager(),
                                ("VEHICLE_DYNAMICS",))
@@ -86,6 +87,11 @@ def test_manual_requester_with_secoc_brakes_the_ecu(db, keys, tmp_path, bus_pair
             req.tick(now_s=t)
             node.tick(now_s=t)
         assert ecu.state == "ACTIVE" and ecu.commanded_decel_mps2 == pytest.approx(6.0, abs=0.01)
+        # and the gateway trusts the ECU's authenticated status
+        fb = req.poll(now_s=0.8)
+        assert fb.state == "ACTIVE" and not fb.lost and fb.request_accepted
+        gw = req.stats["status_secoc"]
+        assert gw["accepted"] >= 70 and gw["synced"] == 1 and gw["forged"] == 0
         counts = node.rx_filter.counts
         assert counts["accepted"] >= 2 * 80 and counts["synced"] == 2
         assert sum(v for k, v in counts.items() if k not in ("accepted", "synced")) == 0
@@ -139,3 +145,33 @@ def test_world_readable_gateway_key_is_a_one_line_config_error(db, keys, bus_pai
         BrakeRequester(bus_pair[0], CanConfig(secoc=True, secoc_key_file=str(gw_key)), db=db,
                        scheduling="manual")
     assert "accessible by group or others" in str(exc.value) and "\n" not in str(exc.value)
+
+
+def test_gateway_ignores_forged_ecu_status(db, keys, bus_pair):
+    """A forger claims the ECU is ACTIVE and accepting (valid E2E, counter + 1): with SecOC the
+    gateway never takes it, the ECU stays lost."""
+    from dbc.e2e import protect as e2e_protect
+
+    gw_key, _ = keys
+    gw_bus, evil_bus = bus_pair
+    req = BrakeRequester(gw_bus, CanConfig(secoc=True, secoc_key_file=str(gw_key)), db=db,
+                         scheduling="manual")
+    st = db.get_message_by_name("BRAKE_ECU_STATUS")
+    lay = secoc_layouts(db)["BRAKE_ECU_STATUS"]
+    req.start(now_s=0.0)
+    try:
+        for k in range(30):
+            plain = st.encode({"CRC": 0, "COUNTER": 0, "ECU_STATE": "ACTIVE", "ACTUAL_DECEL": 6.0,
+                               "BRAKE_PRESSURE": 60.0, "REQUEST_ACCEPTED": 1,
+                               "REJECT_REASON": 0, "COMMANDED_DECEL": 6.0})
+            evil_bus.send(can.Message(arbitration_id=st.frame_id,
+                                      data=e2e_protect(st, plain, k % 16), is_extended_id=False))
+            evil_bus.send(can.Message(arbitration_id=lay.auth_frame_id, data=bytes([k % 256, 0x10])
+                                      + bytes(6), is_extended_id=False))
+            req.tick(now_s=k * CYCLE_S)
+        fb = req.poll(now_s=0.3)
+        assert fb.lost and fb.state == "UNKNOWN"
+        assert req.stats["status_secoc"]["accepted"] == 0
+        assert req.stats["status_secoc"]["unsynced"] + req.stats["status_secoc"]["forged"] == 30
+    finally:
+        req.stop()

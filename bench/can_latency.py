@@ -4,6 +4,8 @@ latency  time from ``BrakeRequester.set_command(<new REQUEST_MODE>)`` being call
          (another node on the same channel) having received the frame with that mode. Measured
          with ``time.perf_counter`` in the calling thread, which then blocks on the second bus, so
          it includes set_command itself (encode + E2E protect + bus.send) and the receive path.
+         With ``--secoc`` ([can] secoc = true, a key made for the run) it ends when the
+         request's authenticator frame has arrived too: the decision -> usable-by-the-ECU time.
 cycle    deviation of the intervals between consecutive *cyclic* VCAS_BRAKE_REQUEST frames from
          the configured period (10 ms), from the frames' timestamps (socketcan: kernel receive
          time; virtual: send time). The immediate frames (first frame of each new mode) are left
@@ -22,6 +24,7 @@ baseline ``sleep_p99_ms``: the p99 overshoot of a plain ``time.sleep(period)`` o
 
     python bench/can_latency.py --interface virtual --samples 1000
     python bench/can_latency.py -i socketcan -c vcan0
+    python bench/can_latency.py -i socketcan -c vcan0 --secoc
 """
 from __future__ import annotations
 
@@ -71,6 +74,9 @@ def main(argv: list[str] | None = None) -> int:
                     help="CanConfig.rt_priority: SCHED_FIFO priority of the cyclic threads (0: off)")
     ap.add_argument("--baseline-samples", type=int, default=300,
                     help="plain time.sleep(period) calls measured first (0: skip)")
+    ap.add_argument("--secoc", action="store_true",
+                    help="[can] secoc = true with a key made for this run: latency then ends "
+                         "when the request's authenticator frame has arrived")
     args = ap.parse_args(argv)
     if args.samples < 1:
         print("can_latency: error: --samples must be >= 1", file=sys.stderr)
@@ -81,7 +87,21 @@ def main(argv: list[str] | None = None) -> int:
     req_id = req_msg.frame_id
     mode_sig = req_msg.get_signal_by_name("REQUEST_MODE")
     rng = random.Random(args.seed)
-    config = CanConfig(interface=args.interface, channel=channel, rt_priority=args.rt_priority)
+    key_dir = None
+    auth_id = None
+    secoc_kw = {}
+    if args.secoc:
+        import tempfile
+
+        from dbc.secoc import KeyRing, secoc_layouts, write_key_file
+
+        key_dir = tempfile.TemporaryDirectory(prefix="vcas-bench-key-")
+        key_file = Path(key_dir.name) / "gateway.key"
+        write_key_file(key_file, KeyRing.single(os.urandom(16)))  # this run only
+        secoc_kw = {"secoc": True, "secoc_key_file": str(key_file)}
+        auth_id = secoc_layouts(db)["VCAS_BRAKE_REQUEST"].auth_frame_id
+    config = CanConfig(interface=args.interface, channel=channel, rt_priority=args.rt_priority,
+                       **secoc_kw)
     load_1min = os.getloadavg()[0]
 
     sleep_over = []
@@ -98,7 +118,7 @@ def main(argv: list[str] | None = None) -> int:
         probe_bus = open_bus(args.interface, channel, config.bitrate_bps)
         rx = open_bus(args.interface, channel, config.bitrate_bps,
                       can_filters=[{"can_id": i, "can_mask": 0x7FF, "extended": False}
-                                   for i in (req_id, probe_id)])
+                                   for i in (req_id, probe_id, auth_id) if i is not None])
     except Exception as exc:  # noqa: BLE001 - one line for the user
         print(f"can_latency: error: {exc}", file=sys.stderr)
         return 1
@@ -121,7 +141,7 @@ def main(argv: list[str] | None = None) -> int:
 
         def take(msg: can.Message) -> int:
             nonlocal last_mode
-            if msg.arbitration_id == probe_id:
+            if msg.arbitration_id in (probe_id, auth_id):
                 return -1
             m = mode_of(msg)
             stamps.append((msg.timestamp, last_mode is not None and m != last_mode))
@@ -162,6 +182,13 @@ def main(argv: list[str] | None = None) -> int:
                 if m is None:
                     raise RuntimeError(f"no frame with mode {current.name} within 0.5 s")
                 if take(m) == int(current):
+                    while auth_id is not None:  # SecOC: usable once its authenticator is in
+                        m = rx.recv(0.5)
+                        if m is None:
+                            raise RuntimeError("no authenticator frame within 0.5 s")
+                        if m.arbitration_id == auth_id:
+                            break
+                        take(m)
                     latencies.append(time.perf_counter() - t0)
                     break
         # keep collecting cyclic frames until there are enough intervals
@@ -179,6 +206,8 @@ def main(argv: list[str] | None = None) -> int:
         tx.shutdown()
         probe_bus.shutdown()
         rx.shutdown()
+        if key_dir is not None:
+            key_dir.cleanup()
 
     cyclic = [t for t, imm in stamps if not imm]
     period = config.request_period_s
@@ -208,6 +237,7 @@ def main(argv: list[str] | None = None) -> int:
         "immediate_frames": stats["immediate"],
         "send_errors": stats["send_errors"],
         "rt_priority": args.rt_priority,
+        "secoc": bool(args.secoc),
         "loadavg_1min": round(load_1min, 2),
         "python_can": can.__version__,
         "python": platform.python_version(),

@@ -3,7 +3,9 @@
 ``dbc/vcas.dbc`` is the single source of truth for every frame on the bus. The gateway
 (``actuation``), the brake ECU simulator (``firmware_sim``), the HIL bench and the trace tools all
 load it through :func:`load_database`, and pack/unpack frames by signal name only. E2E Profile 2
-protection that any node can apply from the DBC alone lives in :mod:`dbc.e2e`.
+protection that any node can apply from the DBC alone lives in :mod:`dbc.e2e`; SecOC (layout,
+CMAC, keys) in :mod:`dbc.secoc`, freshness in :mod:`dbc.freshness`, the sender and the
+verifying receiver both ends share in :mod:`dbc.secoc_link`.
 """
 from __future__ import annotations
 

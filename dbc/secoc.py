@@ -268,7 +268,7 @@ class KeyFileError(ValueError):
 @dataclass(frozen=True, slots=True)
 class SecOCKey:
     key_id: int
-    key: bytes = b""
+    key: bytes
     accept_until: float | None = None  # wall-clock UNIX time a retired key stops being accepted
 
     def __post_init__(self) -> None:

@@ -190,8 +190,8 @@ def test_stale_frames_are_rejected(n_withheld, n_after, where):
     for _ in range(n_after):  # newer genuine frames arrive and are accepted
         assert len(rx(t, gen.cycle(t))) == 2
         t += CYCLE_S
-    evil = [f for f in withheld if f.can_id not in (LAY["VCAS_BRAKE_REQUEST"].sync_frame_id,)]
-    evil = [f for f in evil if f.can_id != LAY["VCAS_BRAKE_REQUEST"].sync_frame_id]
+    evil = withheld  # data + authenticator pairs only (the sync went out during warm-up)
+    assert not {f.can_id for f in evil} & {lay.sync_frame_id for lay in LAY.values()}
     before = rx.counts
     genuine = gen.cycle(t)
     out = rx(t, insert(genuine, evil, where))

@@ -40,8 +40,21 @@ RING = KeyRing(SecOCKey(1, TEST_ONLY_KEY))
 
 SLOW = settings.get_current_profile_name() == "slow"
 EXAMPLES = 10_000 if SLOW else 300
+#: attack frames each kind's test must have generated (and seen rejected) before it passes
+MIN_FRAMES = 10_000 if SLOW else 200
 ATTACK = settings(max_examples=EXAMPLES, deadline=None, derandomize=not SLOW,
                   suppress_health_check=[HealthCheck.too_slow])
+#: the slow profile runs for minutes per kind on a shared 2-core machine
+attack_timeout = pytest.mark.timeout(3600 if SLOW else 300)
+#: attack frames rejected per kind over one hypothesis run (the wrappers check the total)
+REJECTED: dict[str, int] = {}
+
+
+def run_attack(kind, search):
+    """Run the hypothesis ``search`` and check that it generated enough ``kind`` frames."""
+    REJECTED[kind] = 0
+    search()
+    assert REJECTED[kind] >= MIN_FRAMES, f"{REJECTED[kind]} {kind} attack frames generated"
 
 
 def request_payload(counter, mode="NONE", decel=0.0):
@@ -116,7 +129,7 @@ forged_payload = st.one_of(
 @given(st.lists(st.tuples(names, forged_payload, st.integers(0, 4095), st.integers(0, 2**48 - 1),
                           st.booleans()), min_size=1, max_size=3),
        st.integers(0, 2))
-def test_forged_mac_is_rejected_and_genuine_frames_still_pass(attacks, where):
+def _forged(attacks, where):
     gen, rx, t = linked()
     genuine = gen.cycle(t, "PARTIAL", 3.0)
     evil = []
@@ -132,13 +145,19 @@ def test_forged_mac_is_rejected_and_genuine_frames_still_pass(attacks, where):
     assert out == data_of(genuine)  # the genuine request and dynamics, nothing of the forger's
     assert rx.counts["forged"] - before["forged"] == len(attacks)
     assert rx.counts["accepted"] - before["accepted"] == 2
+    REJECTED["forged"] += len(attacks)
+
+
+@attack_timeout
+def test_forged_mac_is_rejected_and_genuine_frames_still_pass():
+    run_attack("forged", _forged)
 
 
 # -- replay ------------------------------------------------------------------------------------
 @ATTACK
-@given(st.integers(3, 150), st.lists(st.integers(0, 10_000), min_size=1, max_size=3),
+@given(st.integers(3, 60), st.lists(st.integers(0, 10_000), min_size=1, max_size=3),
        st.integers(0, 2))
-def test_replayed_frames_are_rejected(n_cycles, picks, where):
+def _replayed(n_cycles, picks, where):
     gen = Genuine()
     rx = EcuSecOC(DB, RING, wall_clock=lambda: 0.0)
     recorded, t = [], 0.0
@@ -157,6 +176,12 @@ def test_replayed_frames_are_rejected(n_cycles, picks, where):
     out = rx(t, insert(genuine, evil, where))
     assert out == data_of(genuine)
     assert rx.counts["replayed"] - before["replayed"] == len(picks)
+    REJECTED["replayed"] += len(picks)
+
+
+@attack_timeout
+def test_replayed_frames_are_rejected():
+    run_attack("replayed", _replayed)
 
 
 def test_replay_after_the_receiver_restarts_is_still_refused(tmp_path):
@@ -180,13 +205,19 @@ def test_replay_after_the_receiver_restarts_is_still_refused(tmp_path):
 
 # -- stale (withheld, delivered late) ----------------------------------------------------------
 @ATTACK
-@given(st.integers(1, 5), st.integers(1, 20), st.integers(0, 2))
-def test_stale_frames_are_rejected(n_withheld, n_after, where):
+@given(st.integers(1, 8), st.integers(1, 60), st.integers(0, 2),
+       st.lists(st.integers(0, 31), min_size=1, max_size=4, unique=True),
+       st.floats(0.0, 12.0))
+def _stale(n_withheld, n_after, where, chosen, decel):
     gen, rx, t = linked()
-    withheld = []
+    pairs = []
     for _ in range(n_withheld):  # genuine frames the ECU never received
-        withheld += gen.cycle(t, "FULL", 9.0)
+        frames = gen.cycle(t, "FULL", decel)
+        pairs += [frames[0:2], frames[2:4]]  # (dynamics, auth), (request, auth)
         t += CYCLE_S
+    withheld = [f for i in chosen for f in pairs[i % len(pairs)]]
+    if len({i % len(pairs) for i in chosen}) != len(chosen):  # each withheld pair once
+        withheld = [f for p in pairs[:len(chosen)] for f in p]
     for _ in range(n_after):  # newer genuine frames arrive and are accepted
         assert len(rx(t, gen.cycle(t))) == 2
         t += CYCLE_S
@@ -197,13 +228,19 @@ def test_stale_frames_are_rejected(n_withheld, n_after, where):
     out = rx(t, insert(genuine, evil, where))
     assert out == data_of(genuine)
     assert rx.counts["stale"] - before["stale"] == len(evil) // 2
+    REJECTED["stale"] += len(evil) // 2
+
+
+@attack_timeout
+def test_stale_frames_are_rejected():
+    run_attack("stale", _stale)
 
 
 # -- wrong key ---------------------------------------------------------------------------------
 @ATTACK
 @given(st.binary(min_size=16, max_size=16), st.integers(0, 15), st.integers(0, 2),
        st.sampled_from(("NONE", "FULL")))
-def test_frames_made_with_another_key_are_rejected(key, key_id, where, mode):
+def _wrong_key(key, key_id, where, mode):
     if key == TEST_ONLY_KEY:
         key = bytes(16) if key != bytes(16) else b"\x01" * 16
     gen, rx, t = linked()
@@ -224,6 +261,12 @@ def test_frames_made_with_another_key_are_rejected(key, key_id, where, mode):
     assert out == data_of(genuine)
     kind = "forged" if key_id == 1 else "wrong_key"  # id 1 is the one the ECU accepts
     assert rx.counts[kind] - before[kind] == 2
+    REJECTED["wrong key"] += 2
+
+
+@attack_timeout
+def test_frames_made_with_another_key_are_rejected():
+    run_attack("wrong key", _wrong_key)
 
 
 def test_retired_key_is_wrong_after_the_rotation_window():

@@ -33,7 +33,7 @@ class GatewaySecOC:
     frame; :attr:`rx` verifies the ECU's status frames (:meth:`SecOCReceiver.receive`)."""
 
     def __init__(self, db, keys: KeyRing, fvm: FreshnessManager | None = None, *,
-                 sync_period_s: float = 1.0) -> None:
+                 sync_period_s: float | None = None) -> None:
         self.tx = SecOCTransmitter(db, keys, fvm if fvm is not None else FreshnessManager(),
                                    GATEWAY_PROTECTED, sync_period_s=sync_period_s)
         self.frame_ids = {lay.frame_id: name for name, lay in self.tx.layouts.items()}

@@ -21,7 +21,9 @@ authenticator function (payload length 8, freshness length 48), tested for equal
 bits the input is 16 bytes, one AES block. A sync message (``SecOC_SyncMessage``) carries the
 full freshness value; it is authenticated by the next authenticator frame of its message with
 the sync's own data id. The receiver uses a frame only when its authenticator arrives within
-``SecOC_PairTimeout`` ms (see :mod:`firmware_sim.secoc_rx`).
+``SecOC_PairTimeout`` ms (see :mod:`firmware_sim.secoc_rx`). The sync frame goes out before
+the first protected frame and then every ``SecOC_SyncPeriod`` ms (not a ``GenMsgCycleTime``:
+with SecOC off it is not on the bus at all).
 
 Every width, id and window comes from DBC attributes and signal lengths, checked by
 :func:`validate_secoc` as part of :func:`dbc.validate_contract`.
@@ -56,6 +58,7 @@ ATTR_SYNC = "SecOC_SyncMessage"
 ATTR_FV_LENGTH = "SecOC_FreshnessLength"
 ATTR_WINDOW = "SecOC_AcceptanceWindow"
 ATTR_PAIR_MS = "SecOC_PairTimeout"
+ATTR_SYNC_MS = "SecOC_SyncPeriod"
 
 #: messages whose authenticity the code relies on: the contract requires SecOC on each.
 PROTECTED = ("VCAS_BRAKE_REQUEST", "BRAKE_ECU_STATUS", "VEHICLE_DYNAMICS")
@@ -82,6 +85,7 @@ class SecOCLayout:
     mac_tx_bits: int           # truncated MAC in the authenticator frame
     acceptance_window: int     # frames that may be lost between two accepted ones
     pair_timeout_s: float
+    sync_period_s: float       # the sender repeats the sync frame this often (and at start)
     auth_message: object       # cantools Message of the authenticator frame
     sync_message: object
     auth_fields: RawFields     # FRESHNESS, KEY_ID, MAC of the authenticator frame
@@ -183,6 +187,8 @@ def _build_layouts(db) -> dict[str, SecOCLayout]:
              f"{ATTR_WINDOW} must be 1..{(1 << (fv_tx - 1)) - 1} for a {fv_tx}-bit FRESHNESS")
         pair_ms = int(_attr(msg, ATTR_PAIR_MS) or 0)
         need(pair_ms > 0, f"{ATTR_PAIR_MS} must be > 0 ms")
+        sync_ms = int(_attr(msg, ATTR_SYNC_MS) or 0)
+        need(sync_ms > 0, f"{ATTR_SYNC_MS} must be > 0 ms")
         sync_id = _attr(sync, ATTR_DATA_ID)
         need(sync_id is not None and 0 < int(sync_id) <= 0xFFFF,
              f"sync {sync_name} needs its own {ATTR_DATA_ID}")
@@ -194,7 +200,7 @@ def _build_layouts(db) -> dict[str, SecOCLayout]:
             auth_frame_id=auth.frame_id, sync_name=sync.name, sync_frame_id=sync.frame_id,
             sync_data_id=int(sync_id), freshness_bits=fv_bits, freshness_tx_bits=fv_tx,
             key_id_bits=sig["KEY_ID"].length, mac_tx_bits=mac_tx, acceptance_window=window,
-            pair_timeout_s=pair_ms / 1000.0, auth_message=auth, sync_message=sync,
+            pair_timeout_s=pair_ms / 1000.0, sync_period_s=sync_ms / 1000.0, auth_message=auth, sync_message=sync,
             auth_fields=RawFields(auth, AUTH_SIGNALS), sync_fields=RawFields(sync, ("FRESHNESS",)))
     return out
 

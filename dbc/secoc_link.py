@@ -4,7 +4,7 @@ and verifies them. Shared by every node (firmware_sim and actuation only share d
 Where it sits: a sender calls :meth:`SecOCTransmitter.frames` with a protected message's
 E2E-protected payload and sends what it returns, in order, in the same send path::
 
-    [SYNC, AUTH(sync)]   at the first frame and every ``sync_period_s``
+    [SYNC, AUTH(sync)]   at the first frame and every SecOC_SyncPeriod (DBC)
     DATA, AUTH(data)
 
 A receiver runs every received frame through :meth:`SecOCReceiver.receive` before its own logic
@@ -60,10 +60,11 @@ class SecOCTransmitter:
     """Authenticator (and sync) frames for the protected messages one node sends."""
 
     def __init__(self, db, keys: KeyRing, fvm: FreshnessManager, messages: Iterable[str], *,
-                 sync_period_s: float = 1.0) -> None:
+                 sync_period_s: float | None = None) -> None:
         self.layouts = _layouts_for(db, messages)
         self.keys, self.fvm = keys, fvm
-        self.sync_period_s = float(sync_period_s)
+        # None: each message's SecOC_SyncPeriod from the DBC
+        self.sync_period_s = None if sync_period_s is None else float(sync_period_s)
         self._last_sync: dict[str, float] = {}
         self.frames_authenticated = 0
 
@@ -86,7 +87,8 @@ class SecOCTransmitter:
         lay = self.layouts[name]
         out: list[tuple[int, bytes]] = []
         last = self._last_sync.get(name)
-        if last is None or now_s - last >= self.sync_period_s or now_s < last:
+        period = lay.sync_period_s if self.sync_period_s is None else self.sync_period_s
+        if last is None or now_s - last >= period or now_s < last:
             out += self.sync_frames(name)
             self._last_sync[name] = now_s
         fv = self.fvm.next_tx(name, lay.freshness_max)

@@ -27,7 +27,7 @@ class EcuStatusAuth:
     """``filter(now_s, frames) -> frames`` adding SecOC frames after each status frame."""
 
     def __init__(self, db, keys: KeyRing, fvm: FreshnessManager | None = None, *,
-                 sync_period_s: float = 1.0) -> None:
+                 sync_period_s: float | None = None) -> None:
         self.tx = SecOCTransmitter(db, keys, fvm if fvm is not None else FreshnessManager(),
                                    ECU_SENT, sync_period_s=sync_period_s)
         self._ids = {lay.frame_id: name for name, lay in self.tx.layouts.items()}

@@ -41,6 +41,9 @@ def test_every_protected_message_has_an_authenticator_and_a_sync_frame(db):
         assert lay.freshness_tx_bits + lay.key_id_bits + lay.mac_tx_bits == 64
         assert 0 < lay.acceptance_window < 2 ** (lay.freshness_tx_bits - 1)
         assert lay.pair_timeout_s == pytest.approx(0.010)
+        # sync: at start and every SecOC_SyncPeriod, not a cyclic message (absent with SecOC off)
+        assert lay.sync_period_s == pytest.approx(1.0) and not sync.cycle_time
+        assert not auth.cycle_time  # sent with its protected frame, never on its own
         ids |= {lay.data_id, lay.sync_data_id}
     assert len(ids) == 2 * len(lays)  # a frame of one message never verifies as another
 

@@ -122,8 +122,18 @@ class CanConfig:
     # > 0: run the cyclic send threads SCHED_FIFO at this priority (Linux; needs root or
     # CAP_SYS_NICE, else one warning and normal scheduling). 0 = normal scheduling.
     rt_priority: int = 0
+    # SecOC (dbc/secoc.py): true -> every VCAS_BRAKE_REQUEST is followed by its authenticator
+    # frame and the sync frame goes out at start and every second. Needs secoc_key_file.
+    secoc: bool = False
+    secoc_key_file: str | None = None  # written by `vcas keys new` (gateway.key), mode 0600
+    # freshness store (dbc/freshness.py); None -> memory only: values repeat after a restart
+    secoc_freshness_file: str | None = None
 
     def __post_init__(self) -> None:
+        if not isinstance(self.secoc, bool):
+            raise ValueError(f"secoc must be true or false, got {self.secoc!r}")
+        if self.secoc and not self.secoc_key_file:
+            raise ValueError("secoc = true needs secoc_key_file (vcas keys new --out-dir DIR)")
         for name in ("request_period_s", "heartbeat_period_s", "ecu_timeout_s", "send_timeout_s"):
             value = getattr(self, name)
             if isinstance(value, bool) or not isinstance(value, (int, float)) \
@@ -366,6 +376,8 @@ class _CyclicFrame:
         # periodic scheduling: our own grid (perf_counter), see pace()
         self.next_due_s: float | None = None
         self.skipped = 0
+        self.secoc = None  # actuation.secoc_tx.GatewaySecOC when [can] secoc = true
+        self.secoc_after: list[can.Message] = []  # sent by _SendGate right after the frame
 
     def pace(self, now: float) -> None:
         """Keep the cyclic thread on the DBC cycle time: no catch-up bursts.
@@ -411,11 +423,12 @@ class _SendGate:
     from another thread can never overtake a cyclic frame that already holds an older counter.
     """
 
-    __slots__ = ("_bus_lock", "_frame")
+    __slots__ = ("_bus_lock", "_frame", "_bus")
 
-    def __init__(self, bus_lock, frame: _CyclicFrame) -> None:
+    def __init__(self, bus_lock, frame: _CyclicFrame, bus=None) -> None:
         self._bus_lock = bus_lock
         self._frame = frame
+        self._bus = bus  # SecOC: the authenticator frames follow under the same lock
 
     def __enter__(self):
         self._bus_lock.acquire()
@@ -425,6 +438,9 @@ class _SendGate:
         try:
             if exc_type is None:
                 self._frame.sent += 1
+                after, self._frame.secoc_after = self._frame.secoc_after, []
+                for m in after:
+                    self._bus.send(m)
         finally:
             self._bus_lock.release()
             self._frame.lock.release()
@@ -477,6 +493,11 @@ class BrakeRequester(can.Listener):
         self._hb = _CyclicFrame(hb, config.heartbeat_period_s,
                                 _encode_plain(db, HEARTBEAT, heartbeat_signals(db, self._heartbeat)))
         self._frames = (self._request, self._hb)
+        if config.secoc:  # SecOC authenticator frames in every request send path
+            from actuation.secoc_tx import GatewaySecOC
+
+            self._request.secoc = GatewaySecOC.from_config(db, config)
+        self._secoc_rx_lock = threading.Lock()
 
         self._status_msg = st
         self._status_id = (st.frame_id, st.is_extended_frame)
@@ -541,6 +562,11 @@ class BrakeRequester(can.Listener):
                     frame.payload = self._release_payload() if frame is self._request else frame.payload
                 msg.data[:] = frame.next_data()
                 msg.timestamp = time.time()
+                if frame.secoc is not None:
+                    before, frame.secoc_after = frame.secoc.split(
+                        msg.arbitration_id, bytes(msg.data), self._now(None), msg.timestamp)
+                    for m in before:
+                        self._send(frame, m, secoc=False)
             except BaseException:
                 frame.lock.release()
                 raise
@@ -556,7 +582,7 @@ class BrakeRequester(can.Listener):
                                           modifier_callback=modifier)
         bus_lock = getattr(task, "send_lock", None)
         if bus_lock is not None and hasattr(task, "thread"):
-            task.send_lock = _SendGate(bus_lock, frame)
+            task.send_lock = _SendGate(bus_lock, frame, self.bus)
             frame.send_lock = bus_lock
             frame.gated = True
         else:  # pragma: no cover - a backend with its own modifier-capable scheduler
@@ -733,6 +759,17 @@ class BrakeRequester(can.Listener):
             time.sleep(0.01)
 
     def _receive(self, msg: can.Message, now: float) -> None:
+        secoc = self._request.secoc
+        if secoc is not None and not msg.is_error_frame:
+            # [can] secoc: only authenticated BRAKE_ECU_STATUS frames reach the E2E receiver
+            with self._secoc_rx_lock:
+                msgs = secoc.rx.receive(now, [msg])
+            for m in msgs:
+                self._receive_verified(m, now)
+            return
+        self._receive_verified(msg, now)
+
+    def _receive_verified(self, msg: can.Message, now: float) -> None:
         if msg.is_error_frame or (msg.arbitration_id, msg.is_extended_id) != self._status_id:
             self._counts["other_rx"] += 1
             return
@@ -810,6 +847,9 @@ class BrakeRequester(can.Listener):
         out["skipped"] = {f.name: f.skipped for f in self._frames}
         out["status_e2e"] = e2e
         out["status_e2e_state"] = e2e_state
+        if self._request.secoc is not None:  # [can] secoc: the status frames' SecOC verdicts
+            with self._secoc_rx_lock:
+                out["status_secoc"] = dict(self._request.secoc.rx.counts)
         return out
 
     # -- helpers ---------------------------------------------------------------------------
@@ -824,15 +864,24 @@ class BrakeRequester(can.Listener):
         """msg.timestamp for a frame sent outside the cyclic thread."""
         return self._now(None) if self.scheduling == "manual" else time.time()
 
-    def _send(self, frame: _CyclicFrame, msg: can.Message) -> None:
-        """bus.send under the bus's cyclic-send lock. Caller holds ``frame.lock``."""
+    def _send(self, frame: _CyclicFrame, msg: can.Message, *, secoc: bool = True) -> None:
+        """bus.send under the bus's cyclic-send lock. Caller holds ``frame.lock``. With SecOC,
+        the sync frames (when due) go first and the authenticator right after, same lock."""
+        before: list[can.Message] = []
+        after: list[can.Message] = []
+        if secoc and frame.secoc is not None:
+            before, after = frame.secoc.split(msg.arbitration_id, bytes(msg.data),
+                                              self._now(None), msg.timestamp)
         lock = frame.send_lock
         if lock is None:
-            self.bus.send(msg, timeout=self.config.send_timeout_s)
+            for m in (*before, msg, *after):
+                self.bus.send(m, timeout=self.config.send_timeout_s)
         else:
             with lock:
-                self.bus.send(msg, timeout=self.config.send_timeout_s)
-        frame.sent += 1
+                for m in (*before, msg, *after):
+                    self.bus.send(m, timeout=self.config.send_timeout_s)
+        if secoc:
+            frame.sent += 1
 
     def _set_realtime(self, frame: _CyclicFrame) -> None:
         prio = self.config.rt_priority

@@ -3,7 +3,9 @@
 ``dbc/vcas.dbc`` is the single source of truth for every frame on the bus. The gateway
 (``actuation``), the brake ECU simulator (``firmware_sim``), the HIL bench and the trace tools all
 load it through :func:`load_database`, and pack/unpack frames by signal name only. E2E Profile 2
-protection that any node can apply from the DBC alone lives in :mod:`dbc.e2e`.
+protection that any node can apply from the DBC alone lives in :mod:`dbc.e2e`; SecOC (layout,
+CMAC, keys) in :mod:`dbc.secoc`, freshness in :mod:`dbc.freshness`, the sender and the
+verifying receiver both ends share in :mod:`dbc.secoc_link`.
 """
 from __future__ import annotations
 
@@ -12,6 +14,7 @@ from pathlib import Path
 import cantools
 
 from dbc.e2e import ATTRIBUTE, data_id_list
+from dbc.secoc import validate_secoc
 
 __all__ = [
     "DBC_PATH",
@@ -96,3 +99,7 @@ def validate_contract(db, *, source: str = "DBC") -> None:
         if ids is None:  # E2E Profile 2 cannot protect or check the frame without it
             raise ContractError(f"{source}: message {msg_name} has no {ATTRIBUTE} attribute "
                                 f"(16 hex data IDs for E2E Profile 2)")
+    try:  # SecOC: authenticator and sync frames, widths and windows (dbc.secoc)
+        validate_secoc(db)
+    except ValueError as exc:
+        raise ContractError(f"{source}: {exc}") from None

@@ -307,18 +307,13 @@ def summarize_noise(rows: list[dict]) -> list[dict]:
 
 
 def _distinct_runs(specs: list[RunSpec]) -> int | None:
-    """How many of the planned runs are distinct tests, from hil.scenarios' count where it has
-    one (euro-ncap; a robustness run differs from every other one by its noise cell or seed)."""
-    import hil.scenarios as sc
+    """How many of the planned runs are distinct tests (euro-ncap; None for a robustness run,
+    which differs from every other one by its noise cell or seed)."""
+    from hil.scenarios import count_distinct
 
-    fn = getattr(sc, "count_distinct", None)
-    if fn is None or specs[0].tags:
+    if not specs or specs[0].tags:
         return None
-    try:
-        n = fn([s.scenario for s in specs])
-    except Exception:  # noqa: BLE001 - an informational count must not fail a sweep
-        return None
-    return n if isinstance(n, int) else None
+    return count_distinct([s.scenario for s in specs])
 
 
 # -- the sweep -----------------------------------------------------------------------------------

@@ -6,9 +6,6 @@ from pathlib import Path
 
 HIL = Path(__file__).resolve().parents[1] / "hil"
 MAX_LINES = 80
-#: functions another change is splitting (hil/report.py belongs to the report/sweep work);
-#: remove an entry once it is split: the test then holds the line for it too
-PENDING = {("report.py", "build_report")}
 
 
 def test_no_function_in_hil_is_longer_than_80_lines():
@@ -17,6 +14,6 @@ def test_no_function_in_hil_is_longer_than_80_lines():
         for node in ast.walk(ast.parse(path.read_text())):
             if isinstance(node, (ast.FunctionDef, ast.AsyncFunctionDef)):
                 n = node.end_lineno - node.lineno + 1
-                if n > MAX_LINES and (path.name, node.name) not in PENDING:
+                if n > MAX_LINES:
                     long.append(f"{path.name}:{node.lineno} {node.name} ({n} lines)")
     assert not long, long

@@ -298,27 +298,22 @@ def test_sweep_json_prints_the_summary(tmp_path, capsys):
                    **{k: doc[k] for k in ("summary_png", "results_jsonl", "results_parquet")}}
 
 
-def test_the_summary_line_says_how_many_runs_are_distinct_where_scenarios_can_count_them(
-        monkeypatch):
+def test_the_summary_line_says_how_many_runs_are_distinct():
     import argparse
 
-    import hil.scenarios as sc
-    from hil.sweep import _distinct_runs
+    from hil.scenarios import count_distinct
+    from hil.sweep import _distinct_runs, summarize
     from vcas.cli.hil import sweep_line
 
-    specs = plan("euro-ncap")[:3]
-    monkeypatch.setattr(sc, "count_distinct", lambda scns: len({s.family for s in scns}),
-                        raising=False)
-    assert _distinct_runs(specs) == 1
+    specs = plan("euro-ncap")
+    assert _distinct_runs(specs) == count_distinct([s.scenario for s in specs])
+    # two copies of one run are one distinct test
+    assert _distinct_runs([specs[0], specs[0]]) == 1
     assert _distinct_runs(plan("robustness-mini")) is None  # noise cells: every run differs
     rows = [{"family": "CCRs", "outcome": "avoided", "collision": False,
              "euro_ncap_points": 1.0}] * 3
-    from hil.sweep import summarize
-
     summary = {"suite": "euro-ncap", "totals": summarize(rows), "distinct_runs": 1,
                "wall_time_s": 1.0, "resumed_runs": 0}
     args = argparse.Namespace(jobs=2, engine="pool", address=None, scorer="ttc", sensor="objects")
     assert sweep_line(summary, args, Path("o")).startswith(
         "euro-ncap sweep (scorer ttc, sensor objects, 2 jobs): 3 runs (1 distinct) in 1.0 s")
-    monkeypatch.delattr(sc, "count_distinct")
-    assert _distinct_runs(specs) is None

@@ -45,8 +45,21 @@ test-mf4: mf4-venv
 	$(MF4_VENV)/bin/python -m pytest -m "not socketcan" -q -p no:cacheprovider -k mf4 $(MF4_TESTS)
 
 # SocketCAN suite: needs a kernel with vcan0; on this machine run it inside the guest.
+# Every test has 60 s (pytest-timeout's SIGALRM also interrupts a recv() blocked in the kernel,
+# and the run goes on to name the test); the session stops after the test running at 420 s, with
+# its summary (so by 480 s plus the boot); the guest itself is killed at VCANVM_TIMEOUT. The
+# suite takes about 50 s in the guest.
+# pytest's exit 5 (no test selected) is a failure here: the suite is never empty.
+VCANVM         ?= ../shared/tools/run-in-vcan-vm.sh
+VCANVM_TIMEOUT ?= 600
+SOCKETCAN_TEST_TIMEOUT_S ?= 60
 test-socketcan: venv
-	../shared/tools/run-in-vcan-vm.sh $(PY) -m pytest -m socketcan -q
+	@VCANVM_TIMEOUT=$(VCANVM_TIMEOUT) bash $(VCANVM) $(PY) -m pytest -m socketcan -q -p no:cacheprovider \
+	    --timeout $(SOCKETCAN_TEST_TIMEOUT_S) --timeout-method signal --session-timeout 420; rc=$$?; \
+	case $$rc in \
+	  5) echo "test-socketcan: no SocketCAN test was selected (pytest exit 5)" >&2 ;; \
+	  124) echo "test-socketcan: the guest timed out after $(VCANVM_TIMEOUT) s" >&2 ;; \
+	esac; exit $$rc
 
 bench: venv
 	$(PY) bench/can_latency.py

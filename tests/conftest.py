@@ -2,7 +2,9 @@
 from __future__ import annotations
 
 import os
+import select
 import socket
+import time
 from pathlib import Path
 
 import can
@@ -69,6 +71,51 @@ def no_bus_left_open():
         pytest.fail(f"test left {len(leaked)} CAN bus(es) open: {[str(b) for b in leaked]}")
 
 
+def drain(bus, quiet_s: float = 0.0, within_s: float = 2.0, keep=None, first: bool = False) -> list:
+    """Frames from ``bus`` until ``quiet_s`` pass without one, or ``within_s`` after the call at
+    the latest. The absolute deadline is what bounds it: a node that keeps sending (an ECU's 10 ms
+    status) never leaves the bus quiet, and a reader that waited for silence alone would never
+    return. ``keep(msg)`` filters; ``first`` returns at the first frame kept."""
+    deadline = time.monotonic() + within_s
+    out = []
+    while True:
+        left = deadline - time.monotonic()
+        if left <= 0:
+            return out
+        msg = bus.recv(timeout=min(quiet_s, left))
+        if msg is None:
+            return out
+        if keep is None or keep(msg):
+            out.append(msg)
+            if first:
+                return out
+
+
+def read_lines(proc, needle, timeout_s):
+    """Lines of proc's output until one contains needle (or the timeout); returns all read.
+
+    Reads the pipe's file descriptor directly: select() on a buffered reader misses lines that
+    already sit in its buffer (two lines arriving in one chunk) and would wait for the timeout."""
+    lines: list[str] = []
+    fd = proc.stdout.fileno()
+    pending = b""
+    deadline = time.monotonic() + timeout_s
+    while time.monotonic() < deadline:
+        ready, _, _ = select.select([fd], [], [], max(0.0, deadline - time.monotonic()))
+        if not ready:
+            break
+        chunk = os.read(fd, 65536)
+        if not chunk:
+            break
+        *complete, pending = (pending + chunk).split(b"\n")
+        lines += [c.decode(errors="replace") + "\n" for c in complete]
+        if any(needle in line for line in lines):
+            break
+    if pending:
+        lines.append(pending.decode(errors="replace"))
+    return lines
+
+
 @pytest.fixture(scope="session")
 def db():
     from dbc import load_database
@@ -86,12 +133,17 @@ def dashcam_dir():
 # -- wall-clock tests ----------------------------------------------------------------------
 # A few tests exercise the real-time paths (python-can's cyclic thread, the ECU's 10 ms loop) on
 # the wall clock. This 2-core VM now and then stalls a thread for 100 ms or more; such a test is
-# marked `realtime` and gets up to three attempts. A real defect fails all three.
+# marked `realtime` and gets up to three attempts. A real defect fails all three. pytest-timeout
+# arms one timer around all attempts: an attempt it stopped is final, never retried unbounded.
 REALTIME_ATTEMPTS = 3
 
 
 def pytest_configure(config):
     config.addinivalue_line("markers", "realtime: wall-clock test, retried on a scheduler stall")
+
+
+def _timed_out(report) -> bool:
+    return report.failed and "from pytest-timeout" in str(report.longrepr)
 
 
 def pytest_runtest_protocol(item, nextitem):
@@ -102,8 +154,8 @@ def pytest_runtest_protocol(item, nextitem):
     item.ihook.pytest_runtest_logstart(nodeid=item.nodeid, location=item.location)
     for attempt in range(1, REALTIME_ATTEMPTS + 1):
         reports = runtestprotocol(item, nextitem=nextitem, log=False)
-        if not any(r.failed for r in reports):
-            break
+        if not any(r.failed for r in reports) or any(_timed_out(r) for r in reports):
+            break  # a hang is a defect, not a stall: pytest-timeout's one timer is spent
     for r in reports:
         if attempt > 1:
             r.sections.append(("realtime", f"result of attempt {attempt} of {REALTIME_ATTEMPTS}"))

@@ -20,6 +20,7 @@ from pathlib import Path
 
 import can
 import pytest
+from conftest import read_lines
 
 from actuation.can_requester import BrakeRequester
 from actuation.command import BrakeCommand, BrakeReason, RequestMode
@@ -295,16 +296,16 @@ def test_socketcan_ecu_in_its_own_process(db, vcan):
                             cwd=REPO, env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE,
                             text=True)
     try:
-        banner = proc.stdout.readline()
-        assert "brake ECU on" in banner, banner + proc.stderr.read()
+        banner = read_lines(proc, "brake ECU on", 60)
+        assert any("brake ECU on" in line for line in banner), banner
         req, _ = run_realtime_exchange(db, vcan(), vcan())
     finally:
         proc.send_signal(signal.SIGTERM)
         try:
-            out, err = proc.communicate(timeout=10)
+            out, err = proc.communicate(timeout=30)
         except subprocess.TimeoutExpired:
             proc.kill()
-            out, err = proc.communicate()
+            out, err = proc.communicate(timeout=10)
     assert proc.returncode == 0, err
     assert "requests honoured" in out and "error" not in err.lower()
 

@@ -15,6 +15,7 @@ import threading
 import time
 
 import can
+import conftest
 import pytest
 from hypothesis import given, settings, strategies as st
 
@@ -55,10 +56,7 @@ def ids(db):
 
 
 def drain(bus, timeout=0.0):
-    out = []
-    while (m := bus.recv(timeout)) is not None:
-        out.append(m)
-    return out
+    return conftest.drain(bus, quiet_s=timeout)
 
 
 def of(frames, frame_id):
@@ -272,11 +270,11 @@ def test_mode_change_sends_an_extra_frame_at_once(db, buses, ids):
     gaps = []
 
     def next_request(timeout=0.2):
-        m = rx.recv(timeout)
-        while m is not None and m.arbitration_id != ids["VCAS_BRAKE_REQUEST"]:
-            m = rx.recv(timeout)
-        assert m is not None, "request frames stopped"
-        return m
+        got = conftest.drain(rx, quiet_s=timeout, within_s=1.0,
+                             keep=lambda m: m.arbitration_id == ids["VCAS_BRAKE_REQUEST"],
+                             first=True)
+        assert got, "request frames stopped"
+        return got[0]
 
     try:
         modes = [RequestMode.WARN, RequestMode.PARTIAL, RequestMode.FULL, RequestMode.PREFILL,
@@ -290,7 +288,9 @@ def test_mode_change_sends_an_extra_frame_at_once(db, buses, ids):
                                 0.0 if mode is RequestMode.NONE else 30.0))
             before = [f]
             g = next_request()
+            deadline = time.monotonic() + 1.0
             while decode_request(db, g.data)["REQUEST_MODE"] != mode.name:
+                assert time.monotonic() < deadline, f"{mode.name} never sent"
                 before.append(g)  # a cyclic frame already on its way (thread stalled after f)
                 g = next_request()
             gaps.append(time.perf_counter() - t0)

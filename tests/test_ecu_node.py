@@ -9,7 +9,6 @@ from __future__ import annotations
 import logging
 import os
 import re
-import select
 import shutil
 import signal
 import subprocess
@@ -21,6 +20,7 @@ from pathlib import Path
 
 import can
 import pytest
+from conftest import drain, read_lines
 
 from dbc import load_database
 from dbc.e2e import check_crc, protect
@@ -77,14 +77,11 @@ class Peer:
             self.send_cycle(*schedule(now - t0))
             k = max(k + 1, int((time.monotonic() - t0) / CYCLE_S))
 
-    def statuses(self, timeout_s=0.05):
-        out = []
-        while True:
-            msg = self.bus.recv(timeout=timeout_s)
-            if msg is None:
-                return out
-            if msg.arbitration_id == STATUS.frame_id and not msg.is_extended_id:
-                out.append(msg)
+    def statuses(self, quiet_s=0.05, within_s=2.0):
+        """Status frames until ``quiet_s`` without a frame, ``within_s`` at the latest: a live
+        ECU sends every 10 ms and never leaves the bus quiet."""
+        return drain(self.bus, quiet_s=quiet_s, within_s=within_s,
+                     keep=lambda m: m.arbitration_id == STATUS.frame_id and not m.is_extended_id)
 
 
 def decode_all(msgs):
@@ -326,8 +323,7 @@ def test_vcas_ecu_takes_its_bus_from_the_config_file(tmp_path, capsys):
     peer_bus = can.Bus(interface="virtual", channel=channel)
     try:
         assert main(["ecu", "--config", str(cfg), "--duration-s", "0.3"]) == 0
-        statuses = [m for m in iter(lambda: peer_bus.recv(timeout=0), None)
-                    if m.arbitration_id == 0x101]
+        statuses = drain(peer_bus, keep=lambda m: m.arbitration_id == STATUS.frame_id)
     finally:
         peer_bus.shutdown()
     assert len(statuses) >= 20  # 10 ms cycle for 0.3 s, seen on the configured channel
@@ -374,31 +370,6 @@ def _spawn_ecu(*args):
                             stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
 
 
-def _read_line(proc, needle, timeout_s):
-    """Lines of proc's output until one contains needle (or the timeout); returns all read.
-
-    Reads the pipe's file descriptor directly: select() on a buffered reader misses lines that
-    already sit in its buffer (two lines arriving in one chunk) and would wait for the timeout."""
-    lines: list[str] = []
-    fd = proc.stdout.fileno()
-    pending = b""
-    deadline = time.monotonic() + timeout_s
-    while time.monotonic() < deadline:
-        ready, _, _ = select.select([fd], [], [], max(0.0, deadline - time.monotonic()))
-        if not ready:
-            break
-        chunk = os.read(fd, 65536)
-        if not chunk:
-            break
-        *complete, pending = (pending + chunk).split(b"\n")
-        lines += [c.decode(errors="replace") + "\n" for c in complete]
-        if any(needle in line for line in lines):
-            break
-    if pending:
-        lines.append(pending.decode(errors="replace"))
-    return lines
-
-
 def _stop(proc, sig):
     proc.send_signal(sig)
     try:
@@ -406,7 +377,7 @@ def _stop(proc, sig):
         rest, _ = proc.communicate(timeout=30)
     except subprocess.TimeoutExpired:
         proc.kill()
-        proc.communicate()
+        proc.communicate(timeout=10)
         pytest.fail("vcas ecu did not stop on the signal")
     return rest
 
@@ -415,13 +386,13 @@ def _stop(proc, sig):
 def test_vcas_ecu_process_stops_cleanly_on_signal(sig):
     proc = _spawn_ecu("-i", "virtual", "-c", "solo", "--verbose")
     try:
-        lines = _read_line(proc, "STANDBY", 60)
+        lines = read_lines(proc, "STANDBY", 60)
         assert any(line.startswith("vcas ecu: brake ECU on") for line in lines), lines
         rest = _stop(proc, sig)
     finally:
         if proc.poll() is None:
             proc.kill()
-            proc.communicate()
+            proc.communicate(timeout=10)
     assert proc.returncode == 0, rest
     assert "stopped after" in rest and "Traceback" not in rest
 
@@ -437,17 +408,18 @@ def test_vcas_ecu_process_on_vcan0_answers_requests_and_candump_decodes(tmp_path
     proc = _spawn_ecu("-i", "socketcan", "-c", "vcan0", "--verbose")
     bus = can.Bus(interface="socketcan", channel="vcan0")
     try:
-        lines = _read_line(proc, "INIT -> STANDBY", 60)
+        lines = read_lines(proc, "INIT -> STANDBY", 60)
         assert any("brake ECU on" in line for line in lines), lines
         peer = Peer(bus)
         peer.send_realtime(0.8, lambda e: ("NONE", 0.0) if e < 0.2 else ("FULL", 7.0))
-        decoded = decode_all(peer.statuses(timeout_s=0.1))
+        # Stop the ECU first: then the bus does fall quiet and every status it sent is read.
         rest = _stop(proc, signal.SIGTERM)
+        decoded = decode_all(peer.statuses(quiet_s=0.1, within_s=5.0))
     finally:
         bus.shutdown()
         if proc.poll() is None:
             proc.kill()
-            proc.communicate()
+            proc.communicate(timeout=10)
         if candump is not None:
             candump.terminate()
             candump.wait(5)

@@ -6,6 +6,7 @@ from __future__ import annotations
 import can
 import pytest
 from cantools.autosar import compute_profile2_crc
+from conftest import drain
 
 from hil.faults import FaultError, TapBus, parse_fault, parse_faults
 from hil.report import outcome_line
@@ -119,10 +120,7 @@ def _heartbeat(db, counter):
 
 
 def _drain(bus):
-    out = []
-    while (m := bus.recv(0)) is not None:
-        out.append(m)
-    return out
+    return drain(bus)
 
 
 def test_tap_counts_and_passes_frames_unchanged(db, pair):

@@ -236,6 +236,7 @@ def test_full_to_partial_falls_at_the_fall_rate():
         if prev == pytest.approx(target):
             break
         k += 1
+        assert k < 100_000, "never settled at the PARTIAL target"
     assert now == pytest.approx(t_demand + CFG.min_hold_s + (9.0 - target) / CFG.decel_fall_mps3, abs=0.002)
 
 

@@ -10,6 +10,7 @@ import json
 import uuid
 
 import can
+from conftest import drain
 import cv2
 import numpy as np
 import pytest
@@ -48,10 +49,9 @@ def _approach(path, frames: int, start_range_m: float, closing_mps: float) -> No
 def _requests(db, bus):
     req = db.get_message_by_name("VCAS_BRAKE_REQUEST")
     out = []
-    while (msg := bus.recv(timeout=0)) is not None:
-        if msg.arbitration_id == req.frame_id:
-            assert check_crc(req, msg.data)
-            out.append(req.decode(msg.data))
+    for msg in drain(bus, keep=lambda m: m.arbitration_id == req.frame_id):
+        assert check_crc(req, msg.data)
+        out.append(req.decode(msg.data))
     return out
 
 
@@ -155,7 +155,7 @@ def test_sigterm_in_pwm_only_mode_leaves_pwm_disabled_at_0(tmp_path):
     finally:
         if proc.poll() is None:
             proc.kill()
-            proc.communicate()
+            proc.communicate(timeout=10)
     assert proc.returncode == 0, err
     assert int((ch / "duty_cycle").read_text()) == 0 and int((ch / "enable").read_text()) == 0
     assert "Traceback" not in err

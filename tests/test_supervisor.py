@@ -13,6 +13,7 @@ import time
 from pathlib import Path
 
 import can
+from conftest import drain, read_lines
 import pytest
 
 from actuation.can_requester import BrakeRequester, EcuFeedback
@@ -643,11 +644,6 @@ def decode_all(db, frames, name):
     return out
 
 
-def drain(bus):
-    frames = []
-    while (m := bus.recv(0)) is not None:
-        frames.append(m)
-    return frames
 
 
 class EcuStandIn:
@@ -909,7 +905,8 @@ def test_socketcan_sigterm_to_a_separate_process_leaves_none_last(db, tmp_path):
         proc = subprocess.Popen([sys.executable, "-c", CHILD, str(cfg), str(out)], cwd=REPO, env=env,
                                 stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
         try:
-            assert proc.stdout.readline().strip() == "READY", proc.stderr.read()
+            lines = read_lines(proc, "READY", 60)
+            assert "READY\n" in lines, (lines, proc.stderr.read() if proc.poll() is not None else "")
             proc.send_signal(signal.SIGTERM)
             rc = proc.wait(timeout=10)
         finally:

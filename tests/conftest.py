@@ -116,6 +116,14 @@ def read_lines(proc, needle, timeout_s):
     return lines
 
 
+@pytest.fixture(autouse=True)
+def empty_cwd(tmp_path_factory, monkeypatch):
+    """Every test runs in an empty directory of its own: a file a user left in the checkout
+    (the README's `--out x.mp4`, a vcas.toml) cannot change a result, and nothing a test writes
+    to a relative path lands in the checkout. Subprocesses that need the repo pass cwd=REPO."""
+    monkeypatch.chdir(tmp_path_factory.mktemp("cwd"))
+
+
 @pytest.fixture(scope="session")
 def db():
     from dbc import load_database

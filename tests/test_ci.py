@@ -130,3 +130,29 @@ def test_make_test_socketcan_fails_with_a_reason(tmp_path, fake_venv, rc, needle
     res = _make_socketcan(tmp_path, fake_venv, f"exit {rc}\n")
     assert res.returncode != 0
     assert f"test-socketcan: {needle}" in res.stderr
+
+
+# -- a checkout with a user's leftovers --------------------------------------------------------
+LEFTOVERS = ("x.mp4", "nope.avi", "nope.mp4", "rear.png", "missing.png", "missing.toml",
+             "missing.log", "vcas.toml")
+
+
+def test_tests_do_not_see_files_a_user_left_in_the_working_directory(tmp_path):
+    """After the README's `vcas run ... --out x.mp4` a user runs `make test`: tests that name
+    relative paths must not find that file (or any other leftover) in the directory they run
+    from."""
+    for name in LEFTOVERS:
+        (tmp_path / name).write_bytes(b"left behind by a user\n")
+    env = dict(os.environ, PYTHONPATH=str(REPO))
+    res = subprocess.run(
+        [sys.executable, "-m", "pytest", "-q", "-p", "no:cacheprovider", "--rootdir", str(REPO),
+         "-c", str(REPO / "pyproject.toml"),
+         str(REPO / "tests" / "test_run_cli.py") + "::test_user_mistakes_are_one_line_and_nonzero",
+         str(REPO / "tests" / "test_ingest.py")
+         + "::test_second_source_missing_names_camera_2_and_opens_nothing",
+         str(REPO / "tests" / "test_brakelight.py") + "::test_cli_user_errors_are_one_line",
+         str(REPO / "tests" / "test_config.py") + "::test_config_show_mistakes_are_one_line"],
+        cwd=tmp_path, env=env, capture_output=True, text=True, timeout=240)
+    assert res.returncode == 0, res.stdout[-3000:] + res.stderr[-2000:]
+    assert " passed" in res.stdout and "failed" not in res.stdout
+    assert sorted(p.name for p in tmp_path.iterdir()) == sorted(LEFTOVERS)  # nothing written here

@@ -61,6 +61,7 @@ from actuation.bus import open_bus
 from actuation.command import BrakeCommand, BrakeReason, RequestMode
 from dbc import ContractError, load_database, validate_contract
 from dbc.e2e import COUNTER_MODULO, E2EConfig, E2EReceiver, E2EStatus, data_id_list, protect
+from vcas.config import check_range
 
 __all__ = [
     "ECU_STATES",
@@ -101,6 +102,12 @@ _EPS_S = 1e-9  # simulated clocks summed from 1 ms steps are off by ~1e-16 s per
 # ---------------------------------------------------------------------------------------------
 # Data passed to and from the supervisor
 # ---------------------------------------------------------------------------------------------
+#: Plausible ranges (s) of the [can] times. ecu_timeout_s: at least two 10 ms status cycles, at
+#: most 1 s (beyond it, a lost ECU goes unnoticed while the car covers metres).
+CAN_TIME_RANGES_S = {"request_period_s": (0.001, 1.0), "heartbeat_period_s": (0.001, 10.0),
+                     "ecu_timeout_s": (0.02, 1.0), "send_timeout_s": (0.0001, 0.1)}
+
+
 @dataclass(frozen=True, slots=True)
 class CanConfig:
     """``[can]`` section: bus selection, cycle times and the ECU-status E2E tolerances."""
@@ -124,15 +131,8 @@ class CanConfig:
     rt_priority: int = 0
 
     def __post_init__(self) -> None:
-        for name in ("request_period_s", "heartbeat_period_s", "ecu_timeout_s", "send_timeout_s"):
-            value = getattr(self, name)
-            if isinstance(value, bool) or not isinstance(value, (int, float)) \
-                    or not math.isfinite(value) or value <= 0:
-                raise ValueError(f"{name} must be a number > 0, got {value!r}")
-        if not 0.001 <= self.request_period_s <= 1.0:
-            raise ValueError(f"request_period_s must lie in 0.001..1.0 s, got {self.request_period_s}")
-        if not 0.001 <= self.heartbeat_period_s <= 10.0:
-            raise ValueError(f"heartbeat_period_s must lie in 0.001..10 s, got {self.heartbeat_period_s}")
+        for name, (lo, hi) in CAN_TIME_RANGES_S.items():
+            check_range(name, getattr(self, name), lo, hi, "s")
         if isinstance(self.rt_priority, bool) or not isinstance(self.rt_priority, int) \
                 or not 0 <= self.rt_priority <= 99:
             raise ValueError(f"rt_priority must be an integer in 0..99, got {self.rt_priority!r}")

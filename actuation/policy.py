@@ -54,6 +54,7 @@ import math
 from dataclasses import dataclass
 
 from actuation.command import BrakeCommand, BrakeReason, RequestMode
+from vcas.config import check_range
 from vcas.types import RiskAssessment, RiskReason
 
 __all__ = [
@@ -69,6 +70,12 @@ __all__ = [
 MAX_DECEL_MPS2 = 12.0
 
 _STAGES = (RequestMode.WARN, RequestMode.PREFILL, RequestMode.PARTIAL, RequestMode.FULL)
+
+#: Plausible ranges (s) of the policy's times. Beyond them a value switches a fail-safe off: an
+#: assessment 1e300 s old would still brake; a hold of hours would keep a stage on after the
+#: demand is gone. max_age_s >= 10 ms (less than one camera frame apart is never fresh).
+POLICY_TIME_RANGES_S = {"max_age_s": (0.01, 1.0), "future_tolerance_s": (0.0, 0.1),
+                        "min_hold_s": (0.0, 5.0)}
 
 
 @dataclass(frozen=True, slots=True)
@@ -95,6 +102,8 @@ class PolicyConfig:
     emergency_duty_pct: float = 100.0  # PWM duty of a brake-light emergency (FULL band)
 
     def __post_init__(self) -> None:
+        for name, (lo, hi) in POLICY_TIME_RANGES_S.items():
+            check_range(name, getattr(self, name), lo, hi, "s")
         for f in dataclasses.fields(self):
             value = getattr(self, f.name)
             if isinstance(value, bool) or not isinstance(value, (int, float)) or not math.isfinite(value):
@@ -108,12 +117,6 @@ class PolicyConfig:
         if not (0.0 <= self.hysteresis_confidence < min(gaps)):
             raise ValueError(f"hysteresis_confidence must lie in [0, {min(gaps):.3g}) (below the "
                              f"smallest gap between thresholds), got {self.hysteresis_confidence}")
-        if self.min_hold_s < 0:
-            raise ValueError(f"min_hold_s must be >= 0, got {self.min_hold_s}")
-        if self.max_age_s <= 0:
-            raise ValueError(f"max_age_s must be > 0, got {self.max_age_s}")
-        if self.future_tolerance_s < 0:
-            raise ValueError(f"future_tolerance_s must be >= 0, got {self.future_tolerance_s}")
         if not 0.0 <= self.emergency_min_confidence < 1.0:
             raise ValueError(f"emergency_min_confidence must lie in [0, 1), got {self.emergency_min_confidence}")
         decels = (self.prefill_decel_mps2, self.partial_min_decel_mps2, self.partial_max_decel_mps2,

@@ -49,6 +49,7 @@ from actuation.can_requester import BrakeRequester, EcuFeedback, HeartbeatState
 from actuation.command import BrakeCommand, BrakeReason, RequestMode
 from actuation.policy import BrakePolicy
 from actuation.pwm import PwmOutput, make_pwm
+from vcas.config import check_range
 from vcas.errors import UserError
 from vcas.types import RiskAssessment
 
@@ -77,6 +78,15 @@ log = logging.getLogger(__name__)
 _CAN_ERRORS = (can.CanError, OSError)
 
 
+#: Plausible ranges of the [supervisor] numbers, (low, high, unit). Each one drives a fail-safe:
+#: a watchdog of a billion periods or a start-up of 1e300 s would never fire.
+SUPERVISOR_RANGES = {"frame_rate_hz": (1.0, 240.0, "Hz"), "watchdog_periods": (1, 30, ""),
+                     "startup_timeout_s": (1.0, 300.0, "s"), "tick_rate_hz": (100.0, 10000.0, "Hz"),
+                     "rate_window_s": (0.1, 10.0, "s"), "reject_persist_s": (0.01, 1.0, "s")}
+#: the stale-perception timeout watchdog_periods / frame_rate_hz must not exceed this
+MAX_WATCHDOG_TIMEOUT_S = 1.0
+
+
 @dataclass(frozen=True, slots=True)
 class SupervisorConfig:
     """The ``[supervisor]`` section."""
@@ -91,17 +101,12 @@ class SupervisorConfig:
     reject_persist_s: float = 0.05  # ECU rejecting our frames (CRC/COUNTER/DLC) this long -> degraded
 
     def __post_init__(self) -> None:
-        for name in ("frame_rate_hz", "startup_timeout_s", "tick_rate_hz", "rate_window_s",
-                     "reject_persist_s"):
-            value = getattr(self, name)
-            if isinstance(value, bool) or not isinstance(value, (int, float)) \
-                    or not math.isfinite(value) or value <= 0:
-                raise ValueError(f"{name} must be a finite number > 0, got {value!r}")
-        if isinstance(self.watchdog_periods, bool) or not isinstance(self.watchdog_periods, int) \
-                or self.watchdog_periods < 1:
-            raise ValueError(f"watchdog_periods must be an integer >= 1, got {self.watchdog_periods!r}")
-        if self.tick_rate_hz < 100.0:
-            raise ValueError(f"tick_rate_hz must be >= 100 (the request cycle is 10 ms), got {self.tick_rate_hz}")
+        for name, (lo, hi, unit) in SUPERVISOR_RANGES.items():
+            check_range(name, getattr(self, name), lo, hi, unit, integer=name == "watchdog_periods")
+        if self.watchdog_timeout_s > MAX_WATCHDOG_TIMEOUT_S:
+            raise ValueError(f"watchdog_periods / frame_rate_hz (the stale-perception timeout) must "
+                             f"be at most {MAX_WATCHDOG_TIMEOUT_S:g} s, got {self.watchdog_periods} / "
+                             f"{self.frame_rate_hz:g} Hz = {self.watchdog_timeout_s:.3g} s")
 
     @property
     def watchdog_timeout_s(self) -> float:

@@ -74,7 +74,7 @@ def test_wrong_type_is_named(tmp_path, text, section, fragment):
     ("[pwm]\nbackend = \"gpiod\"\n", "pwm", "backend must be one of"),
     ("[pwm]\nfrequency_hz = -5.0\n", "pwm", "frequency_hz"),
     ("[can]\nrequest_period_s = 0.0\n", "can", "request_period_s"),
-    ("[supervisor]\ntick_rate_hz = 10.0\n", "supervisor", "tick_rate_hz must be >= 100"),
+    ("[supervisor]\ntick_rate_hz = 10.0\n", "supervisor", "tick_rate_hz must be a number in 100..10000 Hz"),
 ])
 def test_bad_value_is_one_line_with_the_section(tmp_path, text, section, fragment):
     with pytest.raises(ConfigError) as err:

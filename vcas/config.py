@@ -26,7 +26,7 @@ else:  # pragma: no cover - Python 3.10 on the Jetson
 
 from vcas.errors import ConfigError
 
-__all__ = ["AppConfig", "SECTIONS", "build", "load_app_config", "load_toml"]
+__all__ = ["AppConfig", "SECTIONS", "build", "check_range", "load_app_config", "load_toml"]
 
 #: section name -> "module:DataclassName". Every field of every section has a default.
 SECTIONS: dict[str, str] = {
@@ -42,6 +42,20 @@ SECTIONS: dict[str, str] = {
     "can": "actuation.can_requester:CanConfig",
     "supervisor": "actuation.supervisor:SupervisorConfig",
 }
+
+
+def check_range(name: str, value: Any, lo: float, hi: float, unit: str = "",
+                integer: bool = False) -> None:
+    """Raise ValueError naming ``name`` and its range unless ``lo <= value <= hi``.
+
+    For the safety timeouts and periods: a value that merely has the right type (``1e300``) would
+    switch off the fail-safe it drives, so each has a stated plausible range (README,
+    *Configuration*)."""
+    what = "an integer" if integer else "a number"
+    ok_type = not isinstance(value, bool) and isinstance(value, int if integer else (int, float))
+    unit_s = f" {unit}" if unit else ""
+    if not ok_type or not (lo <= value <= hi):  # NaN fails the comparison
+        raise ValueError(f"{name} must be {what} in {lo:g}..{hi:g}{unit_s}, got {value!r}")
 
 
 def load_toml(path: str | Path) -> dict[str, Any]:

@@ -2,11 +2,13 @@
 
 User mistakes (:class:`vcas.errors.UserError`, a bus that will not open, a missing file) are
 printed as one line ``vcas <command>: error: ...`` with a non-zero exit status, never a traceback.
+A reader that goes away (``vcas config show | head -2``) ends every command quietly, exit 0.
 """
 from __future__ import annotations
 
 import argparse
 import importlib
+import os
 import sys
 
 from vcas import __version__
@@ -47,7 +49,36 @@ def _one_line(exc: BaseException) -> str:
     return text.splitlines()[0]
 
 
+def _stdout_gone() -> int:
+    """The reader of stdout went away (``| head``): nothing more can be said, and Python's own
+    flush at exit must not fail either, so stdout is pointed at /dev/null. Exit 0, as ``yes |
+    head`` in a ``set -o pipefail`` script would want from a command whose output was enough."""
+    try:
+        fd = sys.stdout.fileno()
+    except (AttributeError, OSError, ValueError):  # replaced stdout (tests): nothing to redirect
+        return 0
+    devnull = os.open(os.devnull, os.O_WRONLY)
+    os.dup2(devnull, fd)
+    os.close(devnull)
+    return 0
+
+
 def main(argv: list[str] | None = None) -> int:
+    try:
+        rc = _run(argv)
+        sys.stdout.flush()  # here, not at interpreter exit: a reader gone must be caught
+        return rc
+    except BrokenPipeError:
+        return _stdout_gone()
+    except SystemExit:  # --help, --version, usage errors: their text is still buffered
+        try:
+            sys.stdout.flush()
+        except BrokenPipeError:
+            _stdout_gone()
+        raise
+
+
+def _run(argv: list[str] | None) -> int:
     parser = build_parser()
     args = parser.parse_args(argv)
     if not getattr(args, "func", None):
@@ -56,6 +87,8 @@ def main(argv: list[str] | None = None) -> int:
     prog = f"vcas {args.command}"
     try:
         rc = args.func(args)
+    except (BrokenPipeError, SystemExit):
+        raise
     except KeyboardInterrupt:
         return 130
     except UserError as exc:

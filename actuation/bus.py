@@ -13,7 +13,11 @@ import can
 
 from vcas.errors import UserError
 
-__all__ = ["BusOpenError", "describe", "open_bus"]
+__all__ = ["BusOpenError", "NO_INTERFACE", "describe", "open_bus"]
+
+#: python-can found no interface in the arguments, its environment or a can.conf
+NO_INTERFACE = ("no CAN interface: give -i/--interface, CAN_INTERFACE or can.conf "
+                "([can] interface in a --config file)")
 
 
 class BusOpenError(UserError):
@@ -54,6 +58,8 @@ def open_bus(interface: str | None = None, channel: object | None = None,
         cfg = can.util.load_config(config={k: v for k, v in params.items()
                                            if k in ("interface", "channel", "bitrate")})
     except can.CanInterfaceNotImplementedError as exc:  # an unknown name from env or a file
+        if interface is None and 'type "None"' in str(exc):  # no name anywhere: not "unknown"
+            raise BusOpenError(NO_INTERFACE) from None
         known = ", ".join(sorted(can.VALID_INTERFACES))
         raise BusOpenError(f"{_one_line(exc)} in {_config_source()} (known: {known})") from None
     except Exception as exc:  # noqa: BLE001 - malformed can.conf (configparser), CAN_CONFIG (json)
@@ -61,8 +67,7 @@ def open_bus(interface: str | None = None, channel: object | None = None,
                            f"{type(exc).__name__}: {_one_line(exc)}") from None
     iface = cfg.get("interface")
     if not iface:
-        raise BusOpenError("no CAN interface given: use --interface (e.g. socketcan, virtual, "
-                           "slcan, remote) or set CAN_INTERFACE / can.conf")
+        raise BusOpenError(NO_INTERFACE)
     if iface not in can.VALID_INTERFACES:
         known = ", ".join(sorted(can.VALID_INTERFACES))
         raise BusOpenError(f"unknown CAN interface '{iface}' (known: {known})")

@@ -10,10 +10,10 @@ import json
 import uuid
 
 import can
-from conftest import drain
 import cv2
 import numpy as np
 import pytest
+from conftest import drain
 
 from dbc.e2e import check_crc
 from vcas.cli import main

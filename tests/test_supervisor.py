@@ -13,8 +13,8 @@ import time
 from pathlib import Path
 
 import can
-from conftest import drain, read_lines
 import pytest
+from conftest import drain, read_lines
 
 from actuation.can_requester import BrakeRequester, EcuFeedback
 from actuation.command import BrakeCommand, BrakeReason, RequestMode

@@ -7,7 +7,11 @@
 #
 # Real CAN: ip link set CH down; ip link set CH type can bitrate BPS restart-ms MS; ip link set CH up.
 # (restart-ms: the controller recovers from bus-off by itself after MS milliseconds.)
+# Everything is checked before the link is touched: the arguments, and that an existing CH is of
+# the kind asked for (a vcan without --vcan, a CAN controller with --vcan, or a non-CAN interface
+# is a usage error, and the link stays as it was).
 # Exit status: 0 done, 1 a command failed, 2 usage error.
+# SETUP_CAN_SYSFS_NET (default /sys/class/net) is read only; the tests point it at a fake tree.
 set -euo pipefail
 
 PROG=${0##*/}
@@ -82,12 +86,33 @@ fi
 bitrate=$((10#$bitrate))
 [[ $restart_ms =~ ^[0-9]+$ ]] || usage_error "--restart-ms must be a non-negative integer, got '$restart_ms'"
 
+SYSFS_NET=${SETUP_CAN_SYSFS_NET:-/sys/class/net}
+exists() { [[ -e $SYSFS_NET/$channel ]]; }
+
+# kind of an existing interface: vcan, can (a controller), or other (not CAN at all)
+link_kind() {
+    local type kind
+    type=$(cat "$SYSFS_NET/$channel/type" 2>/dev/null || echo "?")
+    [[ $type == 280 ]] || { echo other; return; }  # ARPHRD_CAN
+    kind=$(ip -details -json link show dev "$channel" 2>/dev/null |
+        grep -o '"info_kind": *"[^"]*"' | head -1 | sed 's/.*"\([^"]*\)"$/\1/') || true
+    if [[ $kind == vcan || $kind == vxcan ]]; then echo vcan; else echo can; fi
+}
+
 if ((!dry_run)); then
     command -v ip >/dev/null || die "'ip' not found (install iproute2)"
+    if exists; then
+        kind=$(link_kind)
+        if ((vcan)) && [[ $kind != vcan ]]; then
+            usage_error "$channel exists and is not a virtual CAN interface ($kind): drop --vcan"
+        elif ((!vcan)) && [[ $kind == vcan ]]; then
+            usage_error "$channel is a virtual CAN interface: use --vcan $channel"
+        elif ((!vcan)) && [[ $kind == other ]]; then
+            usage_error "$channel is not a CAN interface ('ip link show $channel')"
+        fi
+    fi
     ((EUID == 0)) || die "must run as root (sudo $0 ...)"
 fi
-
-exists() { [[ -e /sys/class/net/$channel ]]; }
 
 if ((vcan)); then
     if ((dry_run)); then
@@ -116,7 +141,7 @@ else
 fi
 
 if ((!dry_run)); then
-    state=$(cat "/sys/class/net/$channel/operstate" 2>/dev/null || echo "?")
+    state=$(cat "$SYSFS_NET/$channel/operstate" 2>/dev/null || echo "?")
     if ((vcan)); then
         echo "$PROG: $channel up (virtual, operstate $state)"
     else

@@ -49,6 +49,40 @@ class ContractError(ValueError):
 
 _CACHE: dict[tuple[str, bool], cantools.database.can.Database] = {}
 
+#: longest excerpt of a parser message in an error line
+_MAX_ERROR_CHARS = 200
+
+
+def _printable(text: str, limit: int = _MAX_ERROR_CHARS) -> str:
+    """One terminal-safe line: whitespace runs become one space, every character outside
+    printable ASCII becomes ``\\xNN`` / ``\\uNNNN`` (random bytes must not reach the terminal
+    raw: control sequences, bells), cut at ``limit`` characters with an ellipsis."""
+    out = []
+    for ch in " ".join(text.split()):
+        if " " <= ch <= "~":
+            out.append(ch)
+        elif ord(ch) < 0x100:
+            out.append(f"\\x{ord(ch):02x}")
+        else:
+            out.append(f"\\u{ord(ch):04x}")
+    line = "".join(out)
+    return line if len(line) <= limit else line[:limit - 3] + "..."
+
+
+def _check_text(p: Path) -> None:
+    """Refuse, in words, what is no DBC text at all: an empty file, binary data."""
+    try:
+        data = p.read_bytes()
+    except OSError as exc:
+        raise ContractError(f"{p}: cannot read DBC: {exc.strerror}") from None
+    if not data.strip():
+        raise ContractError(f"{p}: empty DBC ({len(data)} bytes{', whitespace only' if data else ''})")
+    head = data[:4096]
+    binary = sum(b < 0x20 and b not in b"\t\n\r\f" for b in head)
+    if b"\x00" in head or binary > max(2, len(head) // 100):
+        raise ContractError(f"{p}: not a DBC: binary data, not text (a DBC is a text file that "
+                            f"starts with VERSION or NS_)")
+
 
 def load_database(path: str | Path | None = None, *, validate: bool = True):
     """Load a DBC strictly (cantools ``strict=True``) and, for ours, check the contract.
@@ -62,12 +96,14 @@ def load_database(path: str | Path | None = None, *, validate: bool = True):
         return _CACHE[key]
     if not p.is_file():
         raise ContractError(f"DBC file not found: {p}")
+    _check_text(p)
     try:
         db = cantools.database.load_file(str(p), database_format="dbc", strict=True)
     except Exception as exc:  # cantools raises several types; the user needs one line
-        # one line, but all of it: cantools often puts the point after a newline
-        text = " ".join(str(exc).split()) or type(exc).__name__
-        raise ContractError(f"{p}: cannot load DBC: {text[:300]}") from None
+        # one line, printable, cut: cantools often puts the point after a newline and quotes
+        # the offending input, which may be anything
+        text = _printable(str(exc)) or type(exc).__name__
+        raise ContractError(f"{p}: cannot load DBC: {text}") from None
     if validate:
         validate_contract(db, source=str(p))
     _CACHE[key] = db

@@ -733,7 +733,7 @@ def test_bad_can_config_is_one_config_error(key, value):
 
 
 def test_unknown_can_config_key_is_named():
-    with pytest.raises(ConfigError, match="unknown key 'can.ecu_timeout'"):
+    with pytest.raises(ConfigError, match=r"\[can\] unknown key 'ecu_timeout'"):
         build(CanConfig, {"ecu_timeout": 0.2}, where="can", source="vcas.toml")
 
 

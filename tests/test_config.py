@@ -32,12 +32,12 @@ def load_section(tmp_path, text: str, section: str):
 # -- errors are one line naming file and key ------------------------------------------------------
 @pytest.mark.parametrize("text,section,expected", [
     ("[policy]\nbrake_confidance = 0.7\n", "policy",
-     "unknown key 'policy.brake_confidance' (did you mean 'brake_confidence'?)"),
-    ("[pwm]\nfrequncy_hz = 50.0\n", "pwm", "unknown key 'pwm.frequncy_hz' (did you mean 'frequency_hz'?)"),
-    ("[can]\nbitrate = 500000\n", "can", "unknown key 'can.bitrate' (did you mean 'bitrate_bps'?)"),
+     "[policy] unknown key 'brake_confidance' (did you mean 'brake_confidence'?)"),
+    ("[pwm]\nfrequncy_hz = 50.0\n", "pwm", "[pwm] unknown key 'frequncy_hz' (did you mean 'frequency_hz'?)"),
+    ("[can]\nbitrate = 500000\n", "can", "[can] unknown key 'bitrate' (did you mean 'bitrate_bps'?)"),
     ("[supervisor]\nwatchdog_period = 3\n", "supervisor",
-     "unknown key 'supervisor.watchdog_period' (did you mean 'watchdog_periods'?)"),
-    ("[pwm]\nzzz = 1\n", "pwm", "unknown key 'pwm.zzz'"),
+     "[supervisor] unknown key 'watchdog_period' (did you mean 'watchdog_periods'?)"),
+    ("[pwm]\nzzz = 1\n", "pwm", "[pwm] unknown key 'zzz'"),
 ])
 def test_unknown_key_is_named_with_a_suggestion(tmp_path, text, section, expected):
     with pytest.raises(ConfigError) as err:
@@ -53,12 +53,12 @@ def test_unknown_section_is_named(tmp_path):
 
 
 @pytest.mark.parametrize("text,section,fragment", [
-    ('[pwm]\npin = "33"\n', "pwm", "pwm.pin must be an integer, got '33'"),
-    ("[pwm]\nfrequency_hz = true\n", "pwm", "pwm.frequency_hz must be a number, got True"),
-    ("[policy]\nmin_hold_s = \"0.5\"\n", "policy", "policy.min_hold_s must be a number"),
-    ("[can]\nbitrate_bps = 500000.5\n", "can", "can.bitrate_bps must be an integer"),
+    ('[pwm]\npin = "33"\n', "pwm", "[pwm] pin must be an integer, got '33'"),
+    ("[pwm]\nfrequency_hz = true\n", "pwm", "[pwm] frequency_hz must be a number, got True"),
+    ("[policy]\nmin_hold_s = \"0.5\"\n", "policy", "[policy] min_hold_s must be a number"),
+    ("[can]\nbitrate_bps = 500000.5\n", "can", "[can] bitrate_bps must be an integer"),
     ("[supervisor]\nrestamp_assessments = 1\n", "supervisor", "must be true or false"),
-    ("[can]\nchannel = 0\n", "can", "can.channel must be a string"),
+    ("[can]\nchannel = 0\n", "can", "[can] channel must be a string"),
 ])
 def test_wrong_type_is_named(tmp_path, text, section, fragment):
     with pytest.raises(ConfigError) as err:

@@ -122,7 +122,7 @@ def test_detector_config_from_toml_table():
                 where="detector", source="x.toml")
     assert cfg.vehicle_classes == ("car", "van") and cfg.pedestrian_classes is None
     assert cfg.input_mode == "stitched" and cfg.detect_every_n_frames == 2
-    with pytest.raises(ConfigError, match="unknown key 'detector.score_treshold'.*score_threshold"):
+    with pytest.raises(ConfigError, match=r"\[detector\] unknown key 'score_treshold'.*score_threshold"):
         build(DetectorConfig, {"score_treshold": 0.3}, where="detector", source="x.toml")
     with pytest.raises(ConfigError, match="input_mode"):
         build(DetectorConfig, {"input_mode": "mosaic"}, where="detector", source="x.toml")

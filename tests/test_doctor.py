@@ -199,7 +199,7 @@ def test_bad_config_is_a_fail_line_and_the_other_checks_still_run(machine, tmp_p
     results = run_checks(str(p), machine)
     first = results[0]
     assert first.status == "FAIL" and first.name == "config"
-    assert "unknown key 'policy.min_hold_secs'" in first.detail and "(+1 more)" in first.detail
+    assert "[policy] unknown key 'min_hold_secs'" in first.detail and "(+1 more)" in first.detail
     assert {r.name: r.status for r in results}["pwm"] == "SKIP"  # its section is invalid
     assert [r.name for r in results][1:3] == ["gpio", "pwm"]
 

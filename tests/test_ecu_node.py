@@ -331,7 +331,7 @@ def test_vcas_ecu_takes_its_bus_from_the_config_file(tmp_path, capsys):
 
 
 @pytest.mark.parametrize("text, needle", [
-    ('[can]\ninterfce = "virtual"\n', "unknown key 'can.interfce'"),
+    ('[can]\ninterfce = "virtual"\n', "[can] unknown key 'interfce'"),
     ('[can]\nbitrate_bps = -5\n', "bitrate_bps"),
 ])
 def test_vcas_ecu_bad_config_is_one_line(tmp_path, capsys, text, needle):

@@ -211,7 +211,7 @@ def test_cli_list_names_every_scenario_and_fault(capsys):
     (["hil", "run", "ccrs", "--fault", "explode"], "unknown fault 'explode'"),
     (["hil", "run", "ccrs", "--fault", "drop:200%"], "0..100"),
     (["hil", "run", "ccrs", "--bus", "slcan:/dev/x"], "virtual"),
-    (["hil", "run", "ccrs", "--param", "risk.ttc_brake=2"], "unknown key 'risk.ttc_brake'"),
+    (["hil", "run", "ccrs", "--param", "risk.ttc_brake=2"], "[risk] unknown key 'ttc_brake'"),
     (["hil", "run", "ccrs", "--bench", "step=0.1"], "unknown key 'step'"),
     (["hil", "sweep", "euro-ncep"], "unknown suite"),
 ])

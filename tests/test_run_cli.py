@@ -137,7 +137,7 @@ def test_config_file_supplies_sources_and_rejects_unknown_keys(tmp_path, capsys)
     assert rc == 0 and s["frames"] == 4 and len(s["cameras"]) == 2
     cfg.write_text("[cameras]\ntile_widht_px = 160\n")
     rc, _, err = run(["--config", str(cfg), "--source", v], capsys)
-    assert rc != 0 and "unknown key 'cameras.tile_widht_px'" in err and "tile_width_px" in err
+    assert rc != 0 and "[cameras] unknown key 'tile_widht_px'" in err and "tile_width_px" in err
 
 
 def test_detections_recorded_and_replayed_are_identical(tmp_path, capsys):

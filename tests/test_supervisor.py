@@ -576,7 +576,7 @@ def test_real_requester_send_failures_degrade_the_can_path_at_once(db):
 def test_config_typo_fails_before_any_output(monkeypatch):
     opened = []
     monkeypatch.setattr("actuation.supervisor.make_pwm", lambda *a, **k: opened.append(1))
-    with pytest.raises(ConfigError, match=r"unknown key 'policy.brake_confidance' \(did you mean 'brake_confidence'\?\)"):
+    with pytest.raises(ConfigError, match=r"\[policy\] unknown key 'brake_confidance' \(did you mean 'brake_confidence'\?\)"):
         Supervisor.from_config(app(policy={"brake_confidance": 0.7}))
     with pytest.raises(ConfigError, match="no hardware PWM"):
         Supervisor.from_config(app(pwm={"backend": "jetson", "pin": 12}))

@@ -3,7 +3,8 @@
 Sections are typed dataclasses whose field names carry units (``frequency_hz``, ``timeout_s``).
 :func:`build` turns a TOML table into such a dataclass, recursively, and rejects unknown keys by
 name (with a suggestion), wrong types, and values the dataclass's own ``__post_init__`` refuses,
-always as one :class:`~vcas.errors.ConfigError` line naming the file and the dotted key.
+always as one :class:`~vcas.errors.ConfigError` line naming the file, the section and the key
+the way the file writes them (``vcas.toml: [can] ecu_timeout_s must be ...``).
 
 The sections that make up a whole ``vcas`` config file are listed in :data:`SECTIONS` as
 ``"module:Class"`` strings, imported only when used, so this module depends on no stage.
@@ -71,6 +72,21 @@ def load_toml(path: str | Path) -> dict[str, Any]:
         raise ConfigError(f"{p}: cannot read: {exc.strerror}") from None
 
 
+def _label(path: str) -> str:
+    """A key in error messages, the way the file writes it: ``can.ecu_timeout_s`` ->
+    ``[can] ecu_timeout_s``, ``cameras.sources[0]`` -> ``[cameras] sources[0]``. One style for
+    type, range and unknown-key errors alike. A path without a section (``--bench`` keys) stays."""
+    head, dot, rest = path.partition(".")
+    return f"[{head}] {rest}" if dot else path
+
+
+def _within(where: str) -> str:
+    """Prefix for a message about a key inside ``where`` (a section or a nested table)."""
+    if not where:
+        return ""
+    return f"{_label(where)}: " if "." in where else f"[{where}] "
+
+
 def _type_name(tp) -> str:
     return getattr(tp, "__name__", str(tp))
 
@@ -91,19 +107,24 @@ def _convert(value: Any, tp: Any, where: str, src: str) -> Any:
                 return _convert(value, a, where, src)
             except ConfigError as exc:
                 errors.append(str(exc))
-        raise ConfigError(errors[0] if errors else f"{src}: {where}: invalid value {value!r}")
+        simple = {str: "a string", int: "an integer", float: "a number", bool: "true or false"}
+        alts = [a for a in args if a is not type(None)]
+        if len(alts) > 1 and all(a in simple for a in alts):  # str | int: name both
+            raise ConfigError(f"{src}: {_label(where)} must be {' or '.join(simple[a] for a in alts)}, "
+                              f"got {value!r}")
+        raise ConfigError(errors[0] if errors else f"{src}: {_label(where)}: invalid value {value!r}")
     if dataclasses.is_dataclass(tp):
         if not isinstance(value, dict):
-            raise ConfigError(f"{src}: {where} must be a table, got {type(value).__name__}")
+            raise ConfigError(f"{src}: {_label(where)} must be a table, got {type(value).__name__}")
         return build(tp, value, where=where, source=src)
     if origin in (tuple, list):
         if not isinstance(value, (list, tuple)):
-            raise ConfigError(f"{src}: {where} must be an array, got {type(value).__name__}")
+            raise ConfigError(f"{src}: {_label(where)} must be an array, got {type(value).__name__}")
         if origin is tuple and len(args) == 2 and args[1] is Ellipsis:
             items = [_convert(v, args[0], f"{where}[{i}]", src) for i, v in enumerate(value)]
         elif origin is tuple and args:
             if len(args) != len(value):
-                raise ConfigError(f"{src}: {where} must have {len(args)} entries, has {len(value)}")
+                raise ConfigError(f"{src}: {_label(where)} must have {len(args)} entries, has {len(value)}")
             items = [_convert(v, a, f"{where}[{i}]", src) for i, (v, a) in enumerate(zip(value, args))]
         else:
             inner = args[0] if args else Any
@@ -111,36 +132,36 @@ def _convert(value: Any, tp: Any, where: str, src: str) -> Any:
         return tuple(items) if origin is tuple else items
     if origin is dict:
         if not isinstance(value, dict):
-            raise ConfigError(f"{src}: {where} must be a table")
+            raise ConfigError(f"{src}: {_label(where)} must be a table")
         return dict(value)
     if origin is typing.Literal:
         if value not in args:
-            raise ConfigError(f"{src}: {where} must be one of {', '.join(map(repr, args))}, got {value!r}")
+            raise ConfigError(f"{src}: {_label(where)} must be one of {', '.join(map(repr, args))}, got {value!r}")
         return value
     if tp is float:
         if isinstance(value, bool) or not isinstance(value, (int, float)):
-            raise ConfigError(f"{src}: {where} must be a number, got {value!r}")
+            raise ConfigError(f"{src}: {_label(where)} must be a number, got {value!r}")
         return float(value)
     if tp is int:
         if isinstance(value, bool) or not isinstance(value, int):
-            raise ConfigError(f"{src}: {where} must be an integer, got {value!r}")
+            raise ConfigError(f"{src}: {_label(where)} must be an integer, got {value!r}")
         return value
     if tp is bool:
         if not isinstance(value, bool):
-            raise ConfigError(f"{src}: {where} must be true or false, got {value!r}")
+            raise ConfigError(f"{src}: {_label(where)} must be true or false, got {value!r}")
         return value
     if tp is str:
         if not isinstance(value, str):
-            raise ConfigError(f"{src}: {where} must be a string, got {value!r}")
+            raise ConfigError(f"{src}: {_label(where)} must be a string, got {value!r}")
         return value
     if isinstance(tp, type) and issubclass(tp, __import__("enum").Enum):
         try:
             return tp[value] if isinstance(value, str) else tp(value)
         except (KeyError, ValueError):
             names = ", ".join(m.name for m in tp)
-            raise ConfigError(f"{src}: {where} must be one of {names}, got {value!r}") from None
+            raise ConfigError(f"{src}: {_label(where)} must be one of {names}, got {value!r}") from None
     if isinstance(tp, type) and not isinstance(value, tp):
-        raise ConfigError(f"{src}: {where} must be {_type_name(tp)}, got {value!r}")
+        raise ConfigError(f"{src}: {_label(where)} must be {_type_name(tp)}, got {value!r}")
     return value
 
 
@@ -155,12 +176,12 @@ def build(cls, data: dict[str, Any] | None, *, where: str = "", source: str = "c
         if key not in fields:
             close = difflib.get_close_matches(key, list(fields), n=1)
             hint = f" (did you mean '{close[0]}'?)" if close else ""
-            raise ConfigError(f"{source}: unknown key '{dotted}'{hint}")
+            raise ConfigError(f"{source}: {_within(where)}unknown key '{key}'{hint}")
         kwargs[key] = _convert(value, hints[key], dotted, source)
     try:
         return cls(**kwargs)
     except (ValueError, TypeError) as exc:
-        raise ConfigError(f"{source}: [{where or cls.__name__}] {exc}") from None
+        raise ConfigError(f"{source}: {_within(where) or f'[{cls.__name__}] '}{exc}") from None
 
 
 def _section_class(name: str):

@@ -90,8 +90,9 @@ class IngestConfig:
 
     tile_width_px: int = 640
     tile_height_px: int = 360
-    # camera sources in rig order (left, center, right); ``vcas run --source`` overrides them
-    sources: tuple[str, ...] = ()
+    # camera sources in rig order (left, center, right); ``vcas run --source`` overrides them.
+    # A device index may be an integer (0) or a string ("0"); anything else is a string.
+    sources: tuple[str | int, ...] = ()
     names: tuple[str, ...] = DEFAULT_NAMES
     # false: files are read offline (every frame once, as fast as possible); true: real time
     live: bool = False
@@ -128,6 +129,11 @@ class IngestConfig:
                              "max_consecutive_read_failures >= 1")
         if self.queue_frames < 1 or self.sync_wait_periods <= 0:
             raise ValueError("queue_frames must be >= 1 and sync_wait_periods > 0")
+        for i, src in enumerate(self.sources):
+            if isinstance(src, bool) or not isinstance(src, (str, int)) \
+                    or (isinstance(src, int) and src < 0) or (isinstance(src, str) and not src.strip()):
+                raise ValueError(f"sources[{i}] must be a device index (an integer >= 0) or a "
+                                 f"non-empty file, URL or pipeline string, got {src!r}")
         if not self.names or len(set(self.names)) != len(self.names):
             raise ValueError(f"camera names must be unique and non-empty, got {self.names}")
 

@@ -1,7 +1,25 @@
-"""The bus arguments every bus-using subcommand shares, defined once (python-can style)."""
+"""The bus arguments every bus-using subcommand shares, defined once (python-can style).
+
+``--bus`` has one meaning in every command: the CAN bus to use, ``--bus INTERFACE[:CHANNEL]``
+being the short form of ``-i INTERFACE -c CHANNEL`` (``-i``/``-c`` win where both are given). In
+``vcas run`` it also switches the CAN output on, so there a bare ``--bus`` means "the bus of
+``-i/-c``, else ``[can]``, can.conf or CAN_INTERFACE"; in ``vcas hil run`` a bare ``--bus`` is the
+bench's default, a fresh in-process virtual bus.
+"""
 from __future__ import annotations
 
 import argparse
+
+BUS_METAVAR = "INTERFACE[:CHANNEL]"
+
+
+def split_bus_spec(spec: str | None) -> tuple[str | None, str | None]:
+    """``"socketcan:vcan0"`` -> ("socketcan", "vcan0"), ``"virtual"`` -> ("virtual", None),
+    a bare ``--bus`` (True / None / "") -> (None, None)."""
+    if not isinstance(spec, str) or not spec.strip():
+        return None, None
+    interface, _, channel = spec.strip().partition(":")
+    return interface.strip() or None, channel.strip() or None
 
 
 def add_bus_arguments(parser: argparse.ArgumentParser, *, default_interface: str | None = None,

@@ -18,7 +18,7 @@ import argparse
 import json
 from pathlib import Path
 
-from vcas.cli.busargs import add_bus_arguments
+from vcas.cli.busargs import BUS_METAVAR, add_bus_arguments, split_bus_spec
 from vcas.errors import ConfigError, UserError
 
 __all__ = ["add_subparser", "handler"]
@@ -42,9 +42,10 @@ def add_subparser(subparsers) -> argparse.ArgumentParser:
     run.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
                      help="override a scenario parameter by name (repeatable)")
     _common(run)
-    run.add_argument("--bus", default=None, metavar="SPEC",
+    run.add_argument("--bus", nargs="?", const=None, default=None, metavar=BUS_METAVAR,
                      help="virtual (default: a fresh in-process channel) or socketcan:CHANNEL "
-                          "(the ECU then runs as a separate `vcas ecu` process, real time)")
+                          "(the ECU then runs as a separate `vcas ecu` process, real time); the "
+                          "short form of -i/-c. -c CHANNEL without -i means socketcan")
     add_bus_arguments(run)
     run.add_argument("--fault", action="append", default=[], metavar="NAME[:ARG][@WHEN]",
                      help="inject a fault (repeatable): drop:PCT%%, drop-burst:DUR, delay:DUR, "
@@ -188,6 +189,23 @@ def _list(args) -> int:
     return 0
 
 
+def _bench_bus(args) -> tuple[str | None, str | None]:
+    """(interface, channel) of ``--bus`` / ``-i`` / ``-c``. A channel names a SocketCAN
+    interface: the bench's only bus with channels (its virtual bus is a fresh in-process one), so
+    ``-c vcan0`` alone means socketcan and a channel on the virtual bus is a mistake, not a
+    silently private virtual bus called vcan0."""
+    spec_interface, spec_channel = split_bus_spec(args.bus)
+    interface = args.interface or spec_interface
+    channel = args.channel or spec_channel
+    if interface is None and channel is not None:
+        interface = "socketcan"
+    if interface == "virtual" and channel is not None:
+        raise UserError(f"-c {channel}: the bench's virtual bus is in-process and takes no "
+                        f"channel; for SocketCAN give -i socketcan -c {channel} "
+                        f"(or --bus socketcan:{channel})")
+    return interface, channel
+
+
 def _run(args) -> int:
     from hil.faults import parse_faults
     from hil.report import outcome_line
@@ -196,7 +214,7 @@ def _run(args) -> int:
 
     scn = apply_overrides(get_scenario(args.scenario), parse_assignments(args.set))
     faults = parse_faults(args.fault)
-    bus = parse_bus(args.bus, args.interface, args.channel)
+    bus = parse_bus(None, *_bench_bus(args))
     bench, _ = _bench(args)
     app = _app_config(_config_data(args), args)
     if Path(args.trace).name != args.trace:

@@ -24,7 +24,7 @@ import time
 from dataclasses import dataclass, field
 from typing import Any, Callable
 
-from vcas.cli.busargs import add_bus_arguments
+from vcas.cli.busargs import BUS_METAVAR, add_bus_arguments, split_bus_spec
 from vcas.config import AppConfig, load_app_config
 from vcas.errors import UserError
 
@@ -88,9 +88,10 @@ def add_run_arguments(p: argparse.ArgumentParser) -> None:
     g.add_argument("--no-risk", action="store_true",
                    help="detection only: no tracking, motion, brake lights or risk")
     g = p.add_argument_group("actuation (only when --bus or --pwm is given)")
-    g.add_argument("--bus", action="store_true",
+    g.add_argument("--bus", nargs="?", const=True, default=False, metavar=BUS_METAVAR,
                    help="send CAN brake requests and the heartbeat, monitor the brake ECU; the bus "
-                        "comes from --interface/--channel/--bitrate, else [can], can.conf or "
+                        "comes from INTERFACE[:CHANNEL] (e.g. socketcan:can0, the short form of "
+                        "-i/-c) or --interface/--channel/--bitrate, else [can], can.conf or "
                         "CAN_INTERFACE/CAN_CHANNEL")
     g.add_argument("--pwm", choices=("sim", "jetson", "sysfs"), default=None,
                    help="drive the PWM brake output with this backend (default: [pwm] backend "
@@ -384,7 +385,9 @@ def actuation(args: argparse.Namespace, app: AppConfig):
         # offline files carry media time, not the supervisor's clock: judge freshness on arrival
         app.replace("supervisor", restamp_assessments=True)
     if args.bus:
-        over = {k: v for k, v in (("interface", args.interface), ("channel", args.channel),
+        spec_interface, spec_channel = split_bus_spec(args.bus)
+        over = {k: v for k, v in (("interface", args.interface or spec_interface),
+                                  ("channel", args.channel or spec_channel),
                                   ("bitrate_bps", args.bitrate)) if v is not None}
         if over:
             app.replace("can", **over)

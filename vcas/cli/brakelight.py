@@ -73,7 +73,12 @@ def handler(args: argparse.Namespace) -> int:
 def add_subparser(subparsers) -> None:
     p = subparsers.add_parser(
         "brakelight", help="brake lights on/off in one picture of a vehicle's rear",
-        description=__doc__.split("\n\n")[0])
+        description="The classical brake-light analysis of one picture of a vehicle's rear "
+                    "(lamp pair, CHMSL, night mode). Prints one line such as 'on  score 0.93  "
+                    "(lamp pair: yes, CHMSL: yes, night: no)', or with --json "
+                    "{\"state\": \"on\", \"score\": 0.93, ...}. One picture has no history: no "
+                    "debounce and no brightness baseline (those need a tracked vehicle, as in "
+                    "vcas run).")
     p.add_argument("image", metavar="IMAGE", help="picture file (anything OpenCV reads)")
     p.add_argument("--box", metavar="x1,y1,x2,y2", default=None,
                    help="the vehicle's box in pixels (default: the whole image); a box that "

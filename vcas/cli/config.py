@@ -94,11 +94,18 @@ def handler(args: argparse.Namespace) -> int:
 def add_subparser(subparsers) -> None:
     p = subparsers.add_parser(
         "config", help="print the effective configuration (every key, as TOML)",
-        description=__doc__.split("\n\n")[0])
+        description="Print the configuration in effect: the built-in defaults, or a --config "
+                    "file over them. See 'vcas config show --help'.")
     sub = p.add_subparsers(dest="config_command", metavar="SUBCOMMAND")
     p.set_defaults(func=lambda args: (p.print_help(), 2)[1])
     show = sub.add_parser("show", help="every section and key with the value in effect",
-                          description=__doc__.split("\n\n")[1].replace("\n", " "))
+                          description="Every key of every section with the value that vcas run, "
+                                      "vcas hil and vcas doctor would use: the file's where it "
+                                      "sets one, the built-in default otherwise. The output is "
+                                      "itself a valid config file (loading it gives the same "
+                                      "sections), so 'vcas config show > my.toml' is a complete "
+                                      "starting point. Keys whose default is unset are printed "
+                                      "as comments, since TOML has no null.")
     show.add_argument("--config", metavar="FILE", default=None,
                       help="vcas TOML config to apply over the defaults")
     show.add_argument("--section", action="append", metavar="NAME", default=None,

@@ -32,19 +32,27 @@ def add_subparser(subparsers) -> argparse.ArgumentParser:
                     "and the ego decelerates by what the ECU reports on the bus.")
     sub = p.add_subparsers(dest="hil_command", metavar="ACTION")
 
-    ls = sub.add_parser("list", help="scenarios and their parameters")
+    ls = sub.add_parser("list", help="scenarios and their parameters",
+                        description="List the scenarios (Euro NCAP CCRs, CCRm, CCRb and the "
+                                    "false-activation set) with the parameters each sets; --all "
+                                    "shows every settable parameter, --json one JSON document.")
     ls.add_argument("--all", action="store_true", help="every settable parameter of each scenario")
     ls.add_argument("--json", action="store_true", help="one JSON document")
     ls.set_defaults(func=_list)
 
-    run = sub.add_parser("run", help="run one scenario closed-loop")
-    run.add_argument("scenario", help="scenario name (see `vcas hil list`)")
+    run = sub.add_parser("run", help="run one scenario closed-loop",
+                         description="Run one scenario closed-loop and write report.json, the "
+                                     "CAN trace and report.png to --out (default "
+                                     "out/hil/SCENARIO). Scenario names: 'vcas hil list'. On "
+                                     "SocketCAN the brake ECU runs as its own 'vcas ecu' process "
+                                     "in real time.")
+    run.add_argument("scenario", help="scenario name (see 'vcas hil list')")
     run.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
                      help="override a scenario parameter by name (repeatable)")
     _common(run)
     run.add_argument("--bus", nargs="?", const=None, default=None, metavar=BUS_METAVAR,
                      help="virtual (default: a fresh in-process channel) or socketcan:CHANNEL "
-                          "(the ECU then runs as a separate `vcas ecu` process, real time); the "
+                          "(the ECU then runs as a separate 'vcas ecu' process, real time); the "
                           "short form of -i/-c. -c CHANNEL without -i means socketcan")
     add_bus_arguments(run)
     run.add_argument("--fault", action="append", default=[], metavar="NAME[:ARG][@WHEN]",
@@ -63,7 +71,11 @@ def add_subparser(subparsers) -> argparse.ArgumentParser:
     run.add_argument("--json", action="store_true", help="print report.json instead of the paragraph")
     run.set_defaults(func=_run)
 
-    sw = sub.add_parser("sweep", help="run a whole test suite (euro-ncap)")
+    sw = sub.add_parser("sweep", help="run a whole test suite (euro-ncap)",
+                        description="Run every scenario of a suite (euro-ncap: every CCRs, CCRm "
+                                    "and CCRb test at every overlap, and the false-activation "
+                                    "cases) on worker processes, and write one report per run "
+                                    "plus the suite's summary to --out.")
     sw.add_argument("suite", help="euro-ncap: every CCRs, CCRm, CCRb test at every overlap and "
                                   "every false-activation case")
     sw.add_argument("--jobs", type=int, default=2, metavar="N", help="worker processes (default 2)")

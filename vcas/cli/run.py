@@ -25,7 +25,8 @@ from dataclasses import dataclass, field
 from typing import Any, Callable
 
 from vcas.cli.busargs import BUS_METAVAR, add_bus_arguments, split_bus_spec
-from vcas.config import AppConfig, load_app_config
+from vcas.cli.params import add_param_argument, load_config
+from vcas.config import AppConfig
 from vcas.errors import UserError
 
 __all__ = ["ProgressPrinter", "RunContext", "add_run_arguments", "add_subparser",
@@ -103,6 +104,7 @@ def add_run_arguments(p: argparse.ArgumentParser) -> None:
     g.add_argument("--save-detections", default=None, metavar="JSONL",
                    help="record every frame's detections as JSON lines (replay:FILE reads them)")
     g.add_argument("--config", default=None, metavar="TOML", help="vcas config file")
+    add_param_argument(g)
     g.add_argument("--progress-every", type=_positive_int, default=100, metavar="N",
                    help="progress line every N frames when stderr is not a terminal")
     g.add_argument("--json", action="store_true",
@@ -185,7 +187,7 @@ def build_pipeline(args: argparse.Namespace, app: AppConfig | None = None, *,
     from vcas.overlay import VideoSink
     from vcas.pipeline import PerceptionPipeline
 
-    app = app if app is not None else load_app_config(getattr(args, "config", None))
+    app = app if app is not None else _app_config(args)
     cams_cfg, det_cfg = _configs(args, app)
     sources = list(getattr(args, "source", None) or cams_cfg.sources)
     if not sources:
@@ -403,9 +405,13 @@ def actuation(args: argparse.Namespace, app: AppConfig):
         yield sup
 
 
+def _app_config(args: argparse.Namespace) -> AppConfig:
+    return load_config(getattr(args, "config", None), getattr(args, "param", None) or ())
+
+
 def handler(args: argparse.Namespace, *, backend: Any = None,
             on_result: Callable | None = None) -> int:
-    app = load_app_config(getattr(args, "config", None))
+    app = _app_config(args)
     if backend is None and not getattr(args, "no_risk", False):
         backend = backend_factory(args, app)
     with _logging_to_stderr(getattr(args, "verbose", False)), actuation(args, app) as sup:

@@ -46,7 +46,11 @@ def add_subparser(subparsers) -> None:
                      help="an interval longer than N cycle times is a gap (default 3)")
     ins.set_defaults(func=_inspect)
 
-    dec = sub.add_parser("decode", help="decoded frames, one per line (like cantools decode)")
+    dec = sub.add_parser("decode", help="decoded frames, one per line (like cantools decode)",
+                         description="Print every frame of a log with its signals decoded by "
+                                     "the DBC, one line per frame, as cantools decode does. "
+                                     "Corrupt lines are skipped with one warning; '| head' ends "
+                                     "quietly.")
     dec.add_argument("file", metavar="FILE", help=f"log file ({_SUFFIXES})")
     dbc_arg(dec)
     dec.add_argument("--id", action="append", default=[], metavar="ID",
@@ -55,7 +59,12 @@ def add_subparser(subparsers) -> None:
                      help="print raw numbers instead of value-table names")
     dec.set_defaults(func=_decode)
 
-    plo = sub.add_parser("plot", help="signals over time as an image")
+    plo = sub.add_parser("plot", help="signals over time as an image",
+                         description="Draw DBC signals of a log over time, one panel per "
+                                     "--signal (comma-joined signals share a panel; value-table "
+                                     "signals as steps with their names), x in seconds from the "
+                                     "first frame. Default for vcas traces: confidence, request "
+                                     "mode, target and actual deceleration, ego speed.")
     plo.add_argument("file", metavar="FILE", help=f"log file ({_SUFFIXES})")
     dbc_arg(plo)
     plo.add_argument("-o", "--out", required=True, metavar="OUT", help="image file (.png, .svg, .pdf)")
@@ -66,7 +75,11 @@ def add_subparser(subparsers) -> None:
     plo.add_argument("--title", default=None, help="figure title (default: the file name)")
     plo.set_defaults(func=_plot)
 
-    con = sub.add_parser("convert", help="convert a log to the format of OUT's suffix")
+    con = sub.add_parser("convert", help="convert a log to the format of OUT's suffix",
+                         description="Convert a CAN log from one format to another; IN's and "
+                                     "OUT's suffixes name the formats. Frames OUT's format "
+                                     "cannot store are counted in a warning, never dropped "
+                                     "silently.")
     con.add_argument("src", metavar="IN", help=f"log file ({_SUFFIXES})")
     con.add_argument("dst", metavar="OUT", help="output log (.log, .asc, .blf, .trc, .csv)")
     con.set_defaults(func=_convert)

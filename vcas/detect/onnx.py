@@ -230,7 +230,7 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("checkpoint", help="transformers checkpoint directory (config.json, weights)")
     ap.add_argument("out", help="output .onnx file")
     ap.add_argument("--size", type=int, default=0, help="input size in px (default: checkpoint)")
-    ap.add_argument("--opset", type=int, default=17)
+    ap.add_argument("--opset", type=int, default=17, help="ONNX opset version (default: 17)")
     ap.add_argument("--static-batch", type=int, default=0, metavar="N",
                     help="fixed batch N instead of a dynamic batch axis")
     args = ap.parse_args(argv)
@@ -239,7 +239,7 @@ def main(argv: list[str] | None = None) -> int:
                         dynamic_batch=not args.static_batch,
                         example_batch=args.static_batch or 1)
     except UserError as exc:
-        print(f"vcas export: error: {exc}", file=sys.stderr)
+        print(f"{ap.prog}: error: {exc}", file=sys.stderr)
         return 2
     print(f"wrote {p} ({p.stat().st_size / 1e6:.1f} MB)")
     return 0

@@ -264,7 +264,8 @@ class TorchEmbedder(Embedder):
         try:
             import torch
         except ImportError:
-            raise UserError("embedder torch:PATH needs PyTorch (pip install 'vcas[perception]')") from None
+            raise UserError("embedder torch:PATH needs PyTorch (pip install -e '.[perception]' in "
+                            "the V-CAS checkout, or make venv)") from None
         import cv2
 
         self._torch, self._cv2 = torch, cv2

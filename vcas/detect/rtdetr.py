@@ -75,7 +75,7 @@ def _import_torch():
         import transformers
     except ImportError as exc:
         raise UserError(f"detector rtdetr needs torch and transformers ({exc.name} is missing): "
-                        "pip install 'vcas[perception]'") from None
+                        "pip install -e '.[perception]' in the V-CAS checkout (or make venv)") from None
     return torch, transformers
 
 

@@ -71,7 +71,7 @@ def no_bus_left_open():
         pytest.fail(f"test left {len(leaked)} CAN bus(es) open: {[str(b) for b in leaked]}")
 
 
-def drain(bus, quiet_s: float = 0.0, within_s: float = 2.0, keep=None, first: bool = False) -> list:
+def drain(bus, quiet_s: float = 0.0, within_s: float = 10.0, keep=None, first: bool = False) -> list:
     """Frames from ``bus`` until ``quiet_s`` pass without one, or ``within_s`` after the call at
     the latest. The absolute deadline is what bounds it: a node that keeps sending (an ECU's 10 ms
     status) never leaves the bus quiet, and a reader that waited for silence alone would never

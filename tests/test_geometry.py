@@ -172,6 +172,6 @@ def test_implausible_calibration_in_a_config_file_is_a_config_error(tmp_path):
 
     p = tmp_path / "c.toml"
     p.write_text('[[calibration.cameras]]\nname = "center"\ncx_px = 99999\ncy_px = -5000\n')
-    with pytest.raises(ConfigError, match=r"calibration.cameras\[0\].*cx_px = 99999") as e:
+    with pytest.raises(ConfigError, match=r"\[calibration\] cameras\[0\]: .*cx_px = 99999") as e:
         load_app_config(p)
     assert str(p) in str(e.value) and "\n" not in str(e.value)

@@ -14,6 +14,7 @@ from pathlib import Path
 
 import can
 import pytest
+from conftest import drain, read_lines
 
 from actuation.can_requester import BrakeRequester, EcuFeedback
 from actuation.command import BrakeCommand, BrakeReason, RequestMode
@@ -575,7 +576,7 @@ def test_real_requester_send_failures_degrade_the_can_path_at_once(db):
 def test_config_typo_fails_before_any_output(monkeypatch):
     opened = []
     monkeypatch.setattr("actuation.supervisor.make_pwm", lambda *a, **k: opened.append(1))
-    with pytest.raises(ConfigError, match=r"unknown key 'policy.brake_confidance' \(did you mean 'brake_confidence'\?\)"):
+    with pytest.raises(ConfigError, match=r"\[policy\] unknown key 'brake_confidance' \(did you mean 'brake_confidence'\?\)"):
         Supervisor.from_config(app(policy={"brake_confidance": 0.7}))
     with pytest.raises(ConfigError, match="no hardware PWM"):
         Supervisor.from_config(app(pwm={"backend": "jetson", "pin": 12}))
@@ -643,11 +644,6 @@ def decode_all(db, frames, name):
     return out
 
 
-def drain(bus):
-    frames = []
-    while (m := bus.recv(0)) is not None:
-        frames.append(m)
-    return frames
 
 
 class EcuStandIn:
@@ -909,7 +905,8 @@ def test_socketcan_sigterm_to_a_separate_process_leaves_none_last(db, tmp_path):
         proc = subprocess.Popen([sys.executable, "-c", CHILD, str(cfg), str(out)], cwd=REPO, env=env,
                                 stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
         try:
-            assert proc.stdout.readline().strip() == "READY", proc.stderr.read()
+            lines = read_lines(proc, "READY", 60)
+            assert "READY\n" in lines, (lines, proc.stderr.read() if proc.poll() is not None else "")
             proc.send_signal(signal.SIGTERM)
             rc = proc.wait(timeout=10)
         finally:

@@ -24,8 +24,9 @@ import time
 from dataclasses import dataclass, field
 from typing import Any, Callable
 
-from vcas.cli.busargs import add_bus_arguments
-from vcas.config import AppConfig, load_app_config
+from vcas.cli.busargs import BUS_METAVAR, add_bus_arguments, split_bus_spec
+from vcas.cli.params import add_param_argument, load_config
+from vcas.config import AppConfig
 from vcas.errors import UserError
 
 __all__ = ["ProgressPrinter", "RunContext", "add_run_arguments", "add_subparser",
@@ -92,9 +93,10 @@ def add_run_arguments(p: argparse.ArgumentParser) -> None:
     g.add_argument("--no-risk", action="store_true",
                    help="detection only: no tracking, motion, brake lights or risk")
     g = p.add_argument_group("actuation (only when --bus or --pwm is given)")
-    g.add_argument("--bus", action="store_true",
+    g.add_argument("--bus", nargs="?", const=True, default=False, metavar=BUS_METAVAR,
                    help="send CAN brake requests and the heartbeat, monitor the brake ECU; the bus "
-                        "comes from --interface/--channel/--bitrate, else [can], can.conf or "
+                        "comes from INTERFACE[:CHANNEL] (e.g. socketcan:can0, the short form of "
+                        "-i/-c) or --interface/--channel/--bitrate, else [can], can.conf or "
                         "CAN_INTERFACE/CAN_CHANNEL")
     g.add_argument("--pwm", choices=("sim", "jetson", "sysfs"), default=None,
                    help="drive the PWM brake output with this backend (default: [pwm] backend "
@@ -109,6 +111,7 @@ def add_run_arguments(p: argparse.ArgumentParser) -> None:
                    help="record every frame's tracks as JSON lines: id, box, label, role, range, "
                         "closing speed, TTC, brake light, in-corridor, confidence")
     g.add_argument("--config", default=None, metavar="TOML", help="vcas config file")
+    add_param_argument(g)
     g.add_argument("--progress-every", type=_positive_int, default=100, metavar="N",
                    help="progress line every N frames when stderr is not a terminal")
     g.add_argument("--json", action="store_true",
@@ -192,7 +195,7 @@ def build_pipeline(args: argparse.Namespace, app: AppConfig | None = None, *,
     from vcas.overlay import VideoSink
     from vcas.pipeline import PerceptionPipeline
 
-    app = app if app is not None else load_app_config(getattr(args, "config", None))
+    app = app if app is not None else _app_config(args)
     cams_cfg, det_cfg = _configs(args, app)
     sources = list(getattr(args, "source", None) or cams_cfg.sources)
     if not sources:
@@ -421,7 +424,9 @@ def actuation(args: argparse.Namespace, app: AppConfig):
         # offline files carry media time, not the supervisor's clock: judge freshness on arrival
         app.replace("supervisor", restamp_assessments=True)
     if args.bus:
-        over = {k: v for k, v in (("interface", args.interface), ("channel", args.channel),
+        spec_interface, spec_channel = split_bus_spec(args.bus)
+        over = {k: v for k, v in (("interface", args.interface or spec_interface),
+                                  ("channel", args.channel or spec_channel),
                                   ("bitrate_bps", args.bitrate)) if v is not None}
         if over:
             app.replace("can", **over)
@@ -437,9 +442,13 @@ def actuation(args: argparse.Namespace, app: AppConfig):
         yield sup
 
 
+def _app_config(args: argparse.Namespace) -> AppConfig:
+    return load_config(getattr(args, "config", None), getattr(args, "param", None) or ())
+
+
 def handler(args: argparse.Namespace, *, backend: Any = None,
             on_result: Callable | None = None) -> int:
-    app = load_app_config(getattr(args, "config", None))
+    app = _app_config(args)
     if backend is None and not getattr(args, "no_risk", False):
         backend = backend_factory(args, app)
     with _logging_to_stderr(getattr(args, "verbose", False)), actuation(args, app) as sup:

@@ -51,7 +51,7 @@ import re
 import threading
 import time
 import warnings
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from typing import Callable
 
 import can
@@ -214,6 +214,9 @@ class HeartbeatState:
     ecu_lost: bool = False  # ECU_LOST
     can_degraded: bool = False  # CAN_DEGRADED
     pwm_active: bool = False  # PWM_ACTIVE
+    # FCW_ACTIVE: the forward collision warning; the requester sets it from the command in force
+    # (BrakeCommand.warning), whatever the supervisor's state says
+    fcw_active: bool = False
 
     def __post_init__(self) -> None:
         if self.system_state not in SYSTEM_STATES:
@@ -228,7 +231,7 @@ class HeartbeatState:
             raise ValueError(f"perception_rate_hz must be finite and >= 0, got {self.perception_rate_hz!r}")
         if self.fault_code not in FAULT_CODES:
             raise ValueError(f"fault_code must be one of {', '.join(FAULT_CODES)}, got {self.fault_code!r}")
-        for name in ("perception_stale", "ecu_lost", "can_degraded", "pwm_active"):
+        for name in ("perception_stale", "ecu_lost", "can_degraded", "pwm_active", "fcw_active"):
             object.__setattr__(self, name, bool(getattr(self, name)))
 
 
@@ -300,6 +303,7 @@ def heartbeat_signals(db, hb: HeartbeatState) -> dict:
         "ECU_LOST": int(hb.ecu_lost),
         "CAN_DEGRADED": int(hb.can_degraded),
         "PWM_ACTIVE": int(hb.pwm_active),
+        "FCW_ACTIVE": int(hb.fcw_active),
     }
 
 
@@ -649,6 +653,8 @@ class BrakeRequester(can.Listener):
             changed = cmd.mode != self._command.mode
             self._command = cmd
             f.payload = payload
+            if cmd.warning != self._heartbeat.fcw_active:
+                self._set_heartbeat(self._heartbeat)
             if not (changed and self._running):
                 return
             try:
@@ -663,6 +669,11 @@ class BrakeRequester(can.Listener):
         """Make ``hb`` the content of every following VCAS_HEARTBEAT frame."""
         if not isinstance(hb, HeartbeatState):
             raise TypeError(f"set_heartbeat needs a HeartbeatState, got {type(hb).__name__}")
+        self._set_heartbeat(hb)
+
+    def _set_heartbeat(self, hb: HeartbeatState) -> None:
+        # FCW_ACTIVE follows the command in force, the rest is the caller's
+        hb = replace(hb, fcw_active=self._command.warning)
         payload = _encode_plain(self.db, HEARTBEAT, heartbeat_signals(self.db, hb))
         with self._hb.lock:
             self._heartbeat = hb

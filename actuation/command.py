@@ -44,9 +44,13 @@ class BrakeCommand:
     ttc_s: float | None
     reason: BrakeReason
     timestamp_s: float
+    # forward collision warning to the driver (VCAS_HEARTBEAT FCW_ACTIVE); True in every stage
+    # from WARN up, so a brake request always comes with a warning
+    warning: bool = False
 
     def __post_init__(self) -> None:
         object.__setattr__(self, "mode", RequestMode(self.mode))
+        object.__setattr__(self, "warning", bool(self.warning))
         object.__setattr__(self, "reason", BrakeReason(self.reason))
         if not (math.isfinite(self.target_decel_mps2) and self.target_decel_mps2 >= 0):
             raise ValueError(f"target_decel_mps2 must be finite and >= 0, got {self.target_decel_mps2}")

@@ -19,6 +19,8 @@ Algorithm (all numbers are fields of :class:`PolicyConfig`; defaults in brackets
 
    i.e. a stage is entered when c rises strictly above its threshold (the paper brakes at
    "> 60 %") and left only once c falls to T_S - h or below.
+   A valid assessment that carries the forward collision warning (``warning``, vcas.risk step 9,
+   its own timing ahead of the brake) demands at least WARN, whatever its confidence.
 3. **Emergency.** A valid assessment with reason BRAKE_LIGHT_NEAR and c > emergency_min_confidence
    [0.5] demands FULL at once (the paper skips speed estimation for a braking vehicle close ahead).
 4. **Hold.** Escalation (S_dem > S) is immediate. Every frame with S_dem >= S refreshes the
@@ -32,7 +34,8 @@ Algorithm (all numbers are fields of :class:`PolicyConfig`; defaults in brackets
 
        a_k = a_{k-1} + clip(a_target - a_{k-1}, -J_fall*dt, +J_rise*dt)
 
-   J_rise = ``decel_rise_mps3`` [40], J_fall = ``decel_fall_mps3`` [20]. While a is still ramping
+   J_rise = ``decel_rise_mps3`` [100: 0 -> 9 m/s^2 in 90 ms, on top of the actuator's own lag;
+   the risk stage counts half of it in its brake delay], J_fall = ``decel_fall_mps3`` [20]. While a is still ramping
    down after the stage left PARTIAL, the CAN mode stays PARTIAL (a NONE request never carries a
    deceleration). Only step 1 releases without a ramp: on bad data, releasing at once is the
    fail-safe choice.
@@ -46,6 +49,9 @@ Algorithm (all numbers are fields of :class:`PolicyConfig`; defaults in brackets
    So duty / 100 is the confidence itself, as in the paper, and a braking duty is never below
    100 * T_BRAKE = 60 %: a receiver can tell "brake" from "no brake" with a wide margin, and a
    confidence that dips while the hold keeps the stage does not drop the duty under that floor.
+8. **Warning output.** ``BrakeCommand.warning`` is True exactly when the held stage or the CAN
+   mode is WARN or above (the warning is held like any stage, ``min_hold_s``); False on any
+   release by step 1.
 """
 from __future__ import annotations
 
@@ -90,7 +96,7 @@ class PolicyConfig:
     partial_min_decel_mps2: float = 3.0  # PARTIAL at brake_confidence
     partial_max_decel_mps2: float = 6.0  # PARTIAL at full_confidence
     full_decel_mps2: float = 9.0  # FULL (UN R152 asks >= 5; dry asphalt gives about 9..10)
-    decel_rise_mps3: float = 40.0  # jerk limit while the requested deceleration rises
+    decel_rise_mps3: float = 100.0  # jerk limit while the requested deceleration rises
     decel_fall_mps3: float = 20.0  # jerk limit while it falls (not on invalid/stale input)
     emergency_duty_pct: float = 100.0  # PWM duty of a brake-light emergency (FULL band)
 
@@ -237,6 +243,8 @@ class BrakePolicy:
         emergency = (assessment.reason is RiskReason.BRAKE_LIGHT_NEAR
                      and c > cfg.emergency_min_confidence)
         demanded = RequestMode.FULL if emergency else stage_for(c, self._stage, cfg)
+        if assessment.warning and demanded < RequestMode.WARN:
+            demanded = RequestMode.WARN
 
         if demanded >= self._stage:
             self._stage = demanded
@@ -256,4 +264,5 @@ class BrakePolicy:
             mode = RequestMode.PARTIAL  # still ramping the brake off; never NONE with a decel
         reason = BrakeReason(int(assessment.reason))
         return BrakeCommand(mode, self._decel_mps2, self._duty(self._stage, c), c,
-                            assessment.ttc_s, reason, float(now_s))
+                            assessment.ttc_s, reason, float(now_s),
+                            warning=mode >= RequestMode.WARN)

@@ -16,7 +16,8 @@ from vcas.config import build
 from vcas.errors import ConfigError, UserError
 from vcas.geometry import default_rig, rear_box_px
 from vcas.risk import (EgoCorridor, PaperScorer, RiskConfig, TrackInfo, TtcScorer,
-                       decel_confidence, make_scorer, ttc_confidence)
+                       brake_confidence_of_ttb, make_scorer, required_decel_now_mps2,
+                       time_to_brake_s)
 from vcas.types import Detections, RiskReason
 
 RIG = default_rig()
@@ -73,28 +74,32 @@ def max_confidence(run):
 
 
 # -- closing: early enough -------------------------------------------------------------------------
-@pytest.mark.parametrize("ego_kmh,target_kmh,lateral_m", [
-    (50.0, 0.0, 0.0),  # Euro NCAP CCRs 50 km/h, 100 % overlap
-    (30.0, 0.0, -0.9),  # CCRs 30 km/h, 50 % overlap
-    (80.0, 20.0, 0.0),  # CCRm 80 km/h onto 20 km/h
+@pytest.mark.parametrize("ego_kmh,target_kmh,lateral_m,limit_ttc_s", [
+    (50.0, 0.0, 0.0, 0.84),  # Euro NCAP CCRs 50 km/h, 100 % overlap
+    (30.0, 0.0, -0.9, 0.56),  # CCRs 30 km/h, 50 % overlap
+    (80.0, 20.0, 0.0, 0.98),  # CCRm 80 km/h onto 20 km/h
 ])
-def test_ttc_scorer_brakes_early_enough_for_a_closing_car(ego_kmh, target_kmh, lateral_m):
-    """> 0.6 (the brake threshold) while the true TTC is still >= 1.2 s: at 50 km/h that leaves
-    time to stop at 10 m/s^2 after 0.2 s of actuation delay (12.4 m, TTC 0.9 s)."""
+def test_ttc_scorer_brakes_at_the_last_moment_and_warns_first(ego_kmh, target_kmh, lateral_m,
+                                                              limit_ttc_s):
+    """Last-moment braking: > 0.6 (PARTIAL) after the physical limit's TTC plus the time the
+    bench's actuation adds (jerk ramp to 9 instead of 10 m/s^2), within 0.5 s of it; > 0.8 (FULL)
+    still before the limit; the warning at least 1.2 s before the first brake."""
     vc = (ego_kmh - target_kmh) / 3.6
     x0 = vc * 4.0  # a Euro NCAP run starts at TTC 4 s
     for seed in range(2):
-        run = simulate(lambda t: (x0 - vc * t, lateral_m), 4.0, seed=seed)
+        # the bench's detector noise (hil.sensors: 0.5 px + 0.5 %), not the 1 px used elsewhere
+        run = simulate(lambda t: (x0 - vc * t, lateral_m), 4.0, seed=seed, noise_px=0.6)
         hit = first_above(run)
         assert hit is not None, "never braked"
         t, x, res = hit
-        assert x / vc >= 1.2, f"first > 0.6 at true TTC {x / vc:.2f} s"
-        assert x / vc <= CFG.ttc_warn_s  # and not before the warning horizon
+        assert limit_ttc_s + 0.1 <= x / vc <= limit_ttc_s + 0.5, f"first > 0.6 at true TTC {x / vc:.2f} s"
         assert res.risk.reason in (RiskReason.TTC, RiskReason.CLOSING_ACCEL)
         assert res.risk.ttc_s == pytest.approx(x / vc, rel=0.25)
-        # full confidence well before contact
-        full = first_above(run, 0.99)
-        assert full is not None and full[1] / vc >= 0.6
+        assert res.risk.warning
+        warn = next(tt for tt, *_, r in run if r.risk.warning)
+        assert t - warn >= 1.2, f"warning only {t - warn:.2f} s before the brake"
+        full = first_above(run, CFG.full_confidence)
+        assert full is not None and full[1] / vc >= limit_ttc_s
 
 
 def test_ttc_scorer_follows_a_lead_that_brakes_hard():
@@ -147,6 +152,7 @@ def test_ttc_scorer_stays_low_without_a_threat(traj, duration):
     for seed in range(2):
         run = simulate(traj, duration, seed=seed, noise_px=1.5)
         assert max_confidence(run) < 0.4
+        assert not any(res.risk.warning for *_, res in run)  # no false warning either
 
 
 @pytest.mark.parametrize("traj", [_next_lane_stationary, _overtaken_in_next_lane])
@@ -154,7 +160,7 @@ def test_next_lane_cars_do_close_but_stay_outside_the_corridor(traj):
     """What keeps the confidence at zero for them is the corridor, not a missing TTC."""
     run = simulate(traj, 4.0)
     infos = [i for *_, res in run for i in res.info.values()]
-    assert any(i.ttc_s is not None and i.ttc_s < CFG.ttc_brake_s for i in infos)
+    assert any(i.ttc_s is not None and i.ttc_s < 1.6 for i in infos)
     assert not any(i.in_corridor for i in infos)
 
 
@@ -206,26 +212,123 @@ def test_corridor_polygon_edges_are_the_projected_road_lines():
 
 
 # -- confidence mappings ---------------------------------------------------------------------------
-def test_ttc_confidence_boundaries_and_monotone_sweep():
-    assert ttc_confidence(CFG.ttc_warn_s) == 0.0
-    assert ttc_confidence(CFG.ttc_warn_s + 1e-6) == 0.0
-    assert ttc_confidence(CFG.ttc_brake_s) == pytest.approx(CFG.brake_confidence)
-    assert ttc_confidence(CFG.ttc_full_s) == 1.0
-    assert ttc_confidence(0.0) == 1.0
-    assert ttc_confidence(None) == 0.0 and ttc_confidence(float("nan")) == 0.0
-    assert ttc_confidence(CFG.ttc_brake_s - 1e-6) > CFG.brake_confidence  # > 0.6 just inside
-    ts = np.linspace(0, 5, 5001)
-    c = ttc_confidence(ts)
+def test_brake_confidence_of_ttb_boundaries_and_monotone_sweep():
+    f = brake_confidence_of_ttb
+    assert f(CFG.fcw_lead_s) == 0.0 and f(CFG.fcw_lead_s + 1e-6) == 0.0 and f(10.0) == 0.0
+    assert f(CFG.fcw_lead_s - 1e-6) > 0.0
+    assert f(CFG.partial_lead_s) == pytest.approx(CFG.brake_confidence)
+    assert f(CFG.partial_lead_s - 1e-6) > CFG.brake_confidence  # the policy's "> 60 %": PARTIAL
+    assert f(CFG.partial_lead_s + 1e-6) < CFG.brake_confidence
+    assert f(0.0) == pytest.approx(CFG.full_confidence)
+    assert f(-1e-6) > CFG.full_confidence  # FULL exactly from the last moment on
+    assert f(1e-6) < CFG.full_confidence
+    assert f(-CFG.full_overshoot_s) == 1.0 and f(-5.0) == 1.0
+    assert f(None) == 0.0 and f(float("nan")) == 0.0
+    ts = np.linspace(-1, 4, 5001)
+    c = np.array([f(t) for t in ts])
     assert (np.diff(c) <= 1e-12).all() and c.min() == 0.0 and c.max() == 1.0
 
 
-def test_decel_confidence_boundaries_and_monotone_sweep():
-    a = CFG.available_decel_mps2
-    assert decel_confidence(CFG.decel_ratio_warn * a) == 0.0
-    assert decel_confidence(CFG.decel_ratio_brake * a) == pytest.approx(CFG.brake_confidence)
-    assert decel_confidence(CFG.decel_ratio_full * a) == 1.0
-    req = np.linspace(0, 15, 3001)
-    assert (np.diff(decel_confidence(req)) >= -1e-12).all()
+def _limit_request_ttc(v_mps, dead_s=0.03, tau_s=0.12, a_max=10.0, dt=1e-4):
+    """The physical limit restated independently (../shared/REFERENCE.md): latest request TTC that
+    still stops short of a stationary target with dead time + first-order lag, by bisection on a
+    fine Euler integration."""
+    def stops_short(ttc0):
+        x, v, a, t = v_mps * ttc0, v_mps, 0.0, 0.0
+        while v > 0:
+            if t >= dead_s:
+                a += (a_max - a) * dt / tau_s
+            v = max(0.0, v - a * dt)
+            x -= v * dt
+            t += dt
+        return x > 0
+    lo, hi = 0.0, 3.0
+    for _ in range(30):
+        mid = (lo + hi) / 2
+        lo, hi = (lo, mid) if stops_short(mid) else (mid, hi)
+    return hi
+
+
+@pytest.mark.parametrize("kmh,ref_ttc", [(10, 0.26), (20, 0.41), (30, 0.56), (40, 0.70), (50, 0.84)])
+def test_ttb_zero_is_the_physical_limit_with_the_reference_actuator(kmh, ref_ttc):
+    """With the reference actuator (30 ms, 120 ms, 10 m/s^2) and no margin, TTB = 0 lands on the
+    latest request TTC of ../shared/REFERENCE.md within 40 ms; the defaults brake later than that
+    never, and within 0.5 s of it."""
+    v = kmh / 3.6
+    assert _limit_request_ttc(v) == pytest.approx(ref_ttc, abs=0.015)
+    # the closed form (v tau of lag distance) is exact once settled, a little early below 20 km/h
+    ttc0 = brentq_ttc(lambda r: time_to_brake_s(r, v, 0.0, 10.0, 0.15, 0.0), v)
+    assert ref_ttc - 0.005 <= ttc0 <= ref_ttc + 0.04
+    # the defaults: TTB = partial_lead_s is the first request, capture time -> bus adds
+    # decision_delay_s (counted in T)
+    first = brentq_ttc(lambda r: time_to_brake_s(r, v, 0.0, CFG.available_decel_mps2,
+                                                 CFG.brake_delay_s, CFG.standstill_margin_m)
+                       - CFG.partial_lead_s, v) - CFG.decision_delay_s
+    assert ref_ttc < first <= ref_ttc + 0.5
+
+
+def brentq_ttc(g, v):
+    """TTC r / v at which g(r) crosses 0 (g increasing in r), by bisection."""
+    lo, hi = 1e-3, 100.0
+    for _ in range(60):
+        mid = (lo + hi) / 2
+        lo, hi = (lo, mid) if g(mid) >= 0 else (mid, hi)
+    return hi / v
+
+
+def test_ttb_boundaries():
+    A, T, m = 9.0, 0.3, 0.5
+    # not closing, not closing faster: never
+    assert time_to_brake_s(20.0, 0.0, 0.0, A, T, m) == math.inf
+    assert time_to_brake_s(20.0, -3.0, 0.0, A, T, m) == math.inf
+    # closing but the relative motion stops by itself (lead pulls away) before the gap is gone
+    assert time_to_brake_s(20.0, 2.0, -1.0, A, T, m) == math.inf
+    # inside the margin already, or a lead braking harder than we can: too late
+    assert time_to_brake_s(0.4, 5.0, 0.0, A, T, m) == -T
+    assert time_to_brake_s(30.0, 0.0, 9.5, A, T, m) == -T
+    # constant closing speed: s* = (r - m) / v - v / (2A)
+    assert time_to_brake_s(20.0, 10.0, 0.0, A, T, m) == pytest.approx(19.5 / 10 - 10 / 18 - T)
+    # a lead braking from equal speed closes in
+    assert time_to_brake_s(12.0, 0.0, 6.0, A, T, m) < time_to_brake_s(40.0, 0.0, 6.0, A, T, m) < 5
+    # a_req reaches A exactly when TTB reaches 0
+    for r, v, a in ((20.0, 10.0, 0.0), (12.0, 2.0, 3.0), (30.0, 15.0, -0.5)):
+        lo, hi = 0.6, r
+        for _ in range(60):  # range at which TTB = 0
+            mid = (lo + hi) / 2
+            lo, hi = (lo, mid) if time_to_brake_s(mid, v, a, A, T, m) >= 0 else (mid, hi)
+        assert required_decel_now_mps2(hi, v, a, T, m) == pytest.approx(A, rel=1e-6)
+    assert required_decel_now_mps2(0.5, 5.0, 0.0, T, m) == math.inf
+    assert required_decel_now_mps2(20.0, -1.0, 0.0, T, m) == 0.0
+    assert required_decel_now_mps2(20.0, 0.0, 2.0, T, m) == pytest.approx(2.0 + 0.36 / (2 * (19.91 - m)))
+
+
+_R = st.floats(0.6, 80.0)
+_V = st.floats(-5.0, 30.0)
+_A = st.floats(-3.0, 8.0)
+
+
+@settings(max_examples=300, deadline=None)
+@given(_R, _V, _A, st.floats(0.0, 5.0), st.floats(0.0, 5.0), st.floats(0.0, 3.0))
+def test_ttb_is_monotone_in_range_closing_speed_and_acceleration(r, v, a, dr, dv, da):
+    """A smaller range, a larger closing speed or a larger closing acceleration never leaves
+    more time to brake (so never a lower confidence)."""
+    A, T, m = 9.0, 0.315, 0.5
+    base = time_to_brake_s(r, v, a, A, T, m)
+    assert time_to_brake_s(r + dr, v, a, A, T, m) >= base - 1e-9
+    assert time_to_brake_s(r, v + dv, a, A, T, m) <= base + 1e-9
+    assert time_to_brake_s(r, v, a + da, A, T, m) <= base + 1e-9
+    assert base >= -T
+
+
+@settings(max_examples=200, deadline=None)
+@given(_R, st.floats(0.5, 30.0), st.floats(0.0, 6.0), st.floats(0.01, 1.0))
+def test_ttb_falls_one_to_one_with_time_while_the_motion_holds(r, v, a, dt):
+    A, T, m = 9.0, 0.315, 0.5
+    ttb0 = time_to_brake_s(r, v, a, A, T, m)
+    r1, v1 = r - v * dt - a * dt * dt / 2, v + a * dt
+    if not (dt < ttb0 < 10) or r1 <= m:
+        return
+    assert time_to_brake_s(r1, v1, a, A, T, m) == pytest.approx(ttb0 - dt, abs=1e-6)
 
 
 # -- scorers on TrackInfo --------------------------------------------------------------------------
@@ -290,9 +393,12 @@ def test_closing_acceleration_and_brake_light_raise_the_confidence():
     c2, ttc2, r2, d2 = s.evaluate(replace(base, brake_light="on"))
     assert c1 > c0 and ttc1 < ttc0 and r1 == RiskReason.CLOSING_ACCEL
     assert c2 > c0 and d2["brake_light_prior"] and r2 == RiskReason.CLOSING_ACCEL
-    # an insignificant acceleration (inside its noise) changes nothing
-    c3 = s.evaluate(replace(base, closing_accel_mps2=1.0, closing_accel_std_mps2=1.0))[0]
+    # an insignificant acceleration (inside its noise) changes nothing, nor a negative one
+    # (mostly our own braking: counting it would release the brake that makes it so)
+    c3 = s.evaluate(replace(base, closing_accel_mps2=0.49, closing_accel_std_mps2=1.0))[0]
     assert c3 == c0
+    c5 = s.evaluate(replace(base, closing_accel_mps2=-5.0, closing_accel_std_mps2=0.1))[0]
+    assert c5 == c0
     # equal speed, but the lead brakes hard close ahead: a collision without closing speed yet
     c4, ttc4, r4, _ = s.evaluate(info(range_m=12.0, rate_per_s=0.0, closing_accel_mps2=6.0,
                                       closing_accel_std_mps2=1.0))
@@ -351,8 +457,12 @@ def test_stale_coasting_tracks_are_not_scored():
 
 
 def test_risk_config_validation_and_factory():
-    with pytest.raises(ValueError, match="ttc_full_s < ttc_brake_s < ttc_warn_s"):
-        RiskConfig(ttc_brake_s=3.5)
+    with pytest.raises(ValueError, match="partial_lead_s < fcw_lead_s"):
+        RiskConfig(partial_lead_s=3.0)
+    with pytest.raises(ValueError, match="brake_confidence < full_confidence"):
+        RiskConfig(full_confidence=0.5)
+    with pytest.raises(ValueError, match="fcw_debounce_frames"):
+        RiskConfig(fcw_debounce_frames=0)
     with pytest.raises(ValueError, match="scorer"):
         RiskConfig(scorer="magic")
     with pytest.raises(ConfigError, match="did you mean 'ttc_warn_s'"):

@@ -28,30 +28,70 @@ Scorer ``paper`` (faithful to the paper)
        paper_accel_full_kmh is the 60 % threshold. The largest c wins, reason ACCEL_TREND. No
        smoothing (as the paper).
 
-Scorer ``ttc`` (default)
+Scorer ``ttc`` (default): last-moment braking and a forward collision warning
+    Symbols: r range (m), v_c closing speed (m/s, + approaching), a closing acceleration (m/s^2,
+    + closing faster, e.g. a lead that brakes), A = available_decel_mps2 what the brake delivers,
+    m = standstill_margin_m the gap to keep, and the delay from the frame's capture until the
+    brake acts as if it were fully applied:
+
+        T = decision_delay_s + brake_dead_time_s + brake_lag_s + brake_ramp_s
+
+    (pipeline latency and debounce; the actuator's dead time; its first-order lag: a lag tau
+    costs v*tau of distance once settled; half the policy's jerk-limited ramp to full).
+
     1. Candidates as above (target roles only), each weighted by
        w_ov = clip(overlap / corridor_full_overlap, 0, 1).
-    2. Closing acceleration a_eff: the range filter's a_c when |a_c| >= closing_accel_min_sigma *
-       sigma(a_c), else 0; with the brake light "on", at least brake_light_decel_mps2 (the light is
+    2. Closing acceleration a_eff = a_c * clip((z - z0) / (z1 - z0), 0, 1) with z = a_c / sigma(a_c)
+       the range filter's estimate and its significance, z0 = closing_accel_min_sigma,
+       z1 = closing_accel_full_sigma; 0 for a_c <= 0 (never negative: a closing deceleration is mostly our own braking, and
+       counting it would call the threat gone while the brake that makes it so is needed); with the brake light "on", at least brake_light_decel_mps2 (the light is
        evidence of deceleration before the range filter can see it).
     3. Closing rate rho_eff = rho - rate_sigma_margin * sigma_rho (rho the fused 1/TTC of scale
        and range, vcas.motion: a young or noisy track must first show it is closing); closing
-       speed v_c = r * rho_eff; without a range, TTC = 1 / rho_eff. (The TTC reported in the
-       assessment is the best estimate, from rho itself; rho_eff only feeds the confidence.)
+       speed v_c = r * rho_eff. (The TTC reported in the assessment is the best estimate, from
+       rho itself and a_c only where z >= z1; rho_eff and a_eff only feed the decisions.)
     4. TTC_eff = 2r / (v_c + sqrt(v_c^2 + 2 a_eff r)) (constant acceleration; equals the Mobileye
        form TTC (1 - sqrt(1 - 2C)) / C with C = -TTC a_eff / v_c, and r / v_c for a_eff = 0).
-    5. c_ttc piecewise linear in TTC_eff: 0 at >= ttc_warn_s, brake_confidence at ttc_brake_s, 1 at
-       <= ttc_full_s.
-    6. Required deceleration a_req = max(a_eff, 0) + v_c^2 / (2 (r - v_c actuation_delay_s -
-       standstill_margin_m)); c_dec piecewise linear in a_req / available_decel_mps2: 0 at <=
-       decel_ratio_warn, brake_confidence at decel_ratio_brake, 1 at >= decel_ratio_full. Counted
-       only while TTC_eff <= ttc_warn_s (a collision is predicted at all).
-    7. c_i = w_ov * max(c_ttc, c_dec); the target is the candidate with the largest c_i (the most
-       relevant in-path object); reason TTC, or CLOSING_ACCEL where a_eff > 0 made the difference.
+       Nothing (no brake, no warning) while TTC_eff > ttc_warn_s.
+    5. Required deceleration if the brake is requested now (relative motion at constant a until
+       the brake acts, then closing deceleration A_req - a)::
+
+           v_T = v_c + a T,   r_T = r - v_c T - a T^2 / 2
+           a_req = a + v_T^2 / (2 (r_T - m))          (inf when r_T <= m)
+
+    6. Time to brake TTB: how long braking at A can wait. Full braking that starts after a wait
+       w (s = w + T until it acts) leaves the gap D(s) = r(s) - m - v(s)^2 / (2 (A - a)) at the
+       relative standstill, with r(s), v(s) the unbraked relative motion. D(s) = 0 is, times
+       2 (A - a) / A, the quadratic
+
+           a s^2 + 2 v_c s - K = 0,   K = (2 (A - a)(r - m) - v_c^2) / A
+
+       whose first root s* = K / (v_c + sqrt(v_c^2 + a K)) gives TTB = s* - T (for v_c < 0 and
+       a > 0, an opening gap that a braking lead turns round, the larger root (sqrt(v_c^2 + a K)
+       - v_c) / a). TTB = +inf when it has none (not closing, or the relative motion stops by
+       itself first); TTB = -T when K <= 0 while closing, or A <= a (too late already). TTB falls 1:1 with time while the motion stays as it is, and
+       a_req >= A exactly when TTB <= 0. Without a range: TTB = TTC_eff - T -
+       no_range_brake_margin_s.
+    7. Brake confidence, piecewise linear and non-increasing in TTB::
+
+           TTB >= fcw_lead_s: 0;  partial_lead_s: brake_confidence (0.6);  0: full_confidence
+           (0.8);  <= -full_overshoot_s: 1
+
+       so the policy's stages follow TTB: PREFILL a little before PARTIAL, PARTIAL (3..6 m/s^2,
+       linear in c) from TTB = partial_lead_s, FULL (9 m/s^2) at the last moment TTB = 0.
+       c_i = w_ov * c(TTB_i); the target is the candidate with the largest c_i; reason TTC, or
+       CLOSING_ACCEL where a_eff > 0 made the difference.
     8. Temporal: rise debounce c_deb(t) = min of the last debounce_frames raw values (a single
        noisy frame cannot brake), release rate limit c(t) >= c(t-1) - release_rate_per_s * dt.
-    No candidate / not closing -> confidence 0 with valid True. Every step is monotone: a smaller
-    TTC, a larger closing speed or acceleration or a smaller range never lowers the confidence.
+    9. Forward collision warning (``RiskAssessment.warning``, its own output): raw when a
+       candidate with w_ov >= fcw_min_overlap_weight has TTB <= fcw_lead_s (the time a driver
+       needs, 1.2 s, plus partial_lead_s and a margin before the first brake request) and
+       TTC_eff <= ttc_warn_s; on after fcw_debounce_frames raw frames in a row, or at once while
+       the confidence is >= brake_confidence (a brake request always warns); off once neither
+       has held for fcw_hold_s.
+    No candidate / not closing -> confidence 0, no warning, valid True. Every step is monotone: a
+    smaller range, a larger closing speed or acceleration never raises TTB nor lowers the
+    confidence.
 """
 from __future__ import annotations
 
@@ -64,7 +104,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from vcas.geometry import CameraCalibration, RigCalibration
-from vcas.motion import required_decel_mps2, ttc_kinematic_s
+from vcas.motion import ttc_kinematic_s
 from vcas.types import DETECTION_ROLES, RiskAssessment, RiskReason
 
 __all__ = [
@@ -75,9 +115,10 @@ __all__ = [
     "SCORERS",
     "TrackInfo",
     "TtcScorer",
-    "decel_confidence",
+    "brake_confidence_of_ttb",
     "make_scorer",
-    "ttc_confidence",
+    "required_decel_now_mps2",
+    "time_to_brake_s",
 ]
 
 
@@ -98,18 +139,25 @@ class RiskConfig:
     max_coast_frames: int = 5  # a track unmatched for longer is not scored
     # detector roles that can be a collision target ("vehicle", "pedestrian"); "other" never is
     target_roles: tuple[str, ...] = ("vehicle", "pedestrian")
-    # ttc scorer
-    ttc_warn_s: float = 3.0  # confidence 0 at and above (Mobileye FCW ~3 s; EU 347/2012)
-    ttc_brake_s: float = 1.6  # confidence = brake_confidence here
-    ttc_full_s: float = 0.8  # confidence 1 at and below
-    brake_confidence: float = 0.6  # the paper's 60 % brake threshold
-    available_decel_mps2: float = 9.0  # what the brakes can give (dry asphalt 9..10)
-    decel_ratio_warn: float = 0.3  # a_req / available at which c_dec starts
-    decel_ratio_brake: float = 0.55  # ... reaches brake_confidence (about UN R152's 5 m/s^2)
-    decel_ratio_full: float = 0.85  # ... reaches 1
-    actuation_delay_s: float = 0.2  # dead time + pressure build-up before full deceleration
-    standstill_margin_m: float = 1.0  # gap to keep when stopped
-    closing_accel_min_sigma: float = 1.5  # |a_c| must exceed this many std to count
+    # ttc scorer: last-moment braking (module docstring, steps 4-7)
+    ttc_warn_s: float = 3.5  # no brake and no warning while TTC_eff is above this
+    brake_confidence: float = 0.6  # the paper's 60 % brake threshold (= the policy's PARTIAL)
+    full_confidence: float = 0.8  # confidence at the last moment, TTB = 0 (= the policy's FULL)
+    available_decel_mps2: float = 9.0  # A: what the brakes give (the policy's FULL request)
+    decision_delay_s: float = 0.12  # capture -> request on the bus: 50 ms pipeline + debounce
+    brake_dead_time_s: float = 0.03  # actuator dead time (../shared/REFERENCE.md: 20..50 ms)
+    brake_lag_s: float = 0.12  # actuator first-order lag tau (pressure build-up)
+    brake_ramp_s: float = 0.045  # half the policy's jerk-limited rise to A (9 / 100 m/s^3)
+    standstill_margin_m: float = 0.5  # gap to keep when stopped
+    partial_lead_s: float = 0.2  # PARTIAL this long before the last moment (staging)
+    full_overshoot_s: float = 0.25  # confidence 1 this long after the last moment
+    no_range_brake_margin_s: float = 0.8  # without a range: TTB = TTC_eff - T - this
+    fcw_lead_s: float = 2.4  # warning at TTB <= this: 1.2 s driver reaction + partial lead
+    fcw_min_overlap_weight: float = 0.5  # a candidate must be at least this much in the path
+    fcw_debounce_frames: int = 2  # raw warning frames in a row before it shows
+    fcw_hold_s: float = 1.0  # the warning stays this long after its last cause
+    closing_accel_min_sigma: float = 0.5  # a_c counts from this many std ...
+    closing_accel_full_sigma: float = 1.5  # ... fully from this many (linear between)
     rate_sigma_margin: float = 1.0  # closing rate used = rho - this many std (young tracks wait)
     brake_light_decel_mps2: float = 2.0  # assumed closing acceleration behind a lit brake light
     debounce_frames: int = 3  # rise debounce (frames)
@@ -138,24 +186,34 @@ class RiskConfig:
             raise ValueError("need 0 <= corridor_min_range_m < corridor_max_range_m")
         if not 0 < self.corridor_min_overlap <= self.corridor_full_overlap <= 1:
             raise ValueError("need 0 < corridor_min_overlap <= corridor_full_overlap <= 1")
-        if not 0 < self.ttc_full_s < self.ttc_brake_s < self.ttc_warn_s:
-            raise ValueError("need 0 < ttc_full_s < ttc_brake_s < ttc_warn_s, got "
-                             f"{self.ttc_full_s}, {self.ttc_brake_s}, {self.ttc_warn_s}")
-        if not 0 < self.brake_confidence < 1:
-            raise ValueError("brake_confidence must lie in (0, 1)")
-        if not 0 < self.decel_ratio_warn < self.decel_ratio_brake < self.decel_ratio_full:
-            raise ValueError("need 0 < decel_ratio_warn < decel_ratio_brake < decel_ratio_full")
+        if not 0 < self.brake_confidence < self.full_confidence < 1:
+            raise ValueError("need 0 < brake_confidence < full_confidence < 1, got "
+                             f"{self.brake_confidence}, {self.full_confidence}")
+        if not 0 < self.partial_lead_s < self.fcw_lead_s:
+            raise ValueError("need 0 < partial_lead_s < fcw_lead_s, got "
+                             f"{self.partial_lead_s}, {self.fcw_lead_s}")
+        if not 0 <= self.closing_accel_min_sigma < self.closing_accel_full_sigma:
+            raise ValueError("need 0 <= closing_accel_min_sigma < closing_accel_full_sigma")
+        if not 0 <= self.fcw_min_overlap_weight <= 1:
+            raise ValueError("fcw_min_overlap_weight must lie in [0, 1]")
         for k in ("available_decel_mps2", "paper_accel_full_kmh", "release_rate_per_s",
-                  "closing_accel_min_sigma"):
+                  "ttc_warn_s", "full_overshoot_s"):
             if getattr(self, k) <= 0:
                 raise ValueError(f"{k} must be > 0")
-        for k in ("actuation_delay_s", "standstill_margin_m", "brake_light_decel_mps2",
-                  "brake_light_near_m", "rate_sigma_margin"):
+        for k in ("decision_delay_s", "brake_dead_time_s", "brake_lag_s", "brake_ramp_s",
+                  "standstill_margin_m", "brake_light_decel_mps2", "brake_light_near_m",
+                  "rate_sigma_margin", "no_range_brake_margin_s", "fcw_hold_s"):
             if getattr(self, k) < 0:
                 raise ValueError(f"{k} must be >= 0")
-        for k in ("max_coast_frames", "debounce_frames"):
-            if not isinstance(getattr(self, k), int) or getattr(self, k) < (1 if k == "debounce_frames" else 0):
-                raise ValueError(f"{k} must be an integer >= {1 if k == 'debounce_frames' else 0}")
+        for k, lo in (("max_coast_frames", 0), ("debounce_frames", 1), ("fcw_debounce_frames", 1)):
+            if isinstance(getattr(self, k), bool) or not isinstance(getattr(self, k), int) \
+                    or getattr(self, k) < lo:
+                raise ValueError(f"{k} must be an integer >= {lo}")
+
+    @property
+    def brake_delay_s(self) -> float:
+        """T: capture -> the brake acts as if fully applied (module docstring)."""
+        return self.decision_delay_s + self.brake_dead_time_s + self.brake_lag_s + self.brake_ramp_s
 
 
 def _opt(v, name: str, lo: float | None = None) -> None:
@@ -297,47 +355,68 @@ class EgoCorridor:
 
 
 # -- confidence mappings -------------------------------------------------------------------------
-def _interp3(x: float, xs: tuple[float, float, float], ys: tuple[float, float, float]) -> float:
-    """np.interp for one Python float over three increasing knots (clamped at the ends)."""
-    if x <= xs[0]:
-        return ys[0]
-    if x >= xs[2]:
-        return ys[2]
-    i = 0 if x < xs[1] else 1
-    return ys[i] + (ys[i + 1] - ys[i]) * (x - xs[i]) / (xs[i + 1] - xs[i])
+def required_decel_now_mps2(range_m: float, closing_speed_mps: float, closing_accel_mps2: float,
+                            delay_s: float, margin_m: float) -> float:
+    """Step 5 of the ttc scorer: the deceleration a brake requested now must give once it acts
+    (after ``delay_s``) to stop the relative motion ``margin_m`` short; inf when that is too late;
+    0 when the relative motion stops by itself before the gap is gone."""
+    r, v, a, T = float(range_m), float(closing_speed_mps), float(closing_accel_mps2), float(delay_s)
+    vT = v + a * T
+    rT = r - v * T - 0.5 * a * T * T
+    if vT <= 0.0:
+        # the relative motion has stopped (or never closed) by the time the brake acts; with
+        # a <= 0 nothing more is needed, with a > 0 the lead still brakes: hold the gap
+        return max(a, 0.0) if rT > margin_m else math.inf
+    if rT <= margin_m:
+        return math.inf
+    return a + vT * vT / (2.0 * (rT - margin_m))
 
 
-def ttc_confidence(ttc_s, config: RiskConfig = RiskConfig()):
-    """Step 5 of the ttc scorer: piecewise linear, non-increasing in TTC; NaN/None -> 0."""
+def time_to_brake_s(range_m: float, closing_speed_mps: float, closing_accel_mps2: float,
+                    available_decel_mps2: float, delay_s: float, margin_m: float) -> float:
+    """Step 6 of the ttc scorer: how long full braking at ``available_decel_mps2`` can still wait
+    (TTB, s). +inf: no collision predicted; <= 0: the last moment has come (or passed)."""
+    r, v, a = float(range_m), float(closing_speed_mps), float(closing_accel_mps2)
+    A, T = float(available_decel_mps2), float(delay_s)
+    B = A - a
+    if B <= 0.0:
+        # the lead brakes at least as hard as we can: only a relative motion that stops by
+        # itself (never, with a >= A > 0) could save it; closing at all means too late
+        return -T if (v > 0.0 or a > 0.0) else math.inf
+    K = (2.0 * B * (r - margin_m) - v * v) / A
+    disc = v * v + a * K
+    if v >= 0.0:
+        if v == 0.0 and a <= 0.0:
+            return math.inf  # not closing and not closing faster
+        if K <= 0.0:
+            return -T
+        if disc < 0.0:
+            return math.inf  # closing, but the relative motion stops (a < 0) before D reaches 0
+        return K / (v + math.sqrt(disc)) - T
+    # opening now: only a lead that brakes (a > 0) turns it round, at s0 = -v / a; the same
+    # quadratic's larger root is the first one after s0
+    if a <= 0.0:
+        return math.inf
+    if disc < 0.0:
+        return -T  # the gap at the turn-round is below the margin already
+    return (-v + math.sqrt(disc)) / a - T
+
+
+def brake_confidence_of_ttb(ttb_s: float | None, config: RiskConfig = RiskConfig()) -> float:
+    """Step 7 of the ttc scorer: piecewise linear, non-increasing in TTB; None/NaN -> 0."""
     cfg = config
-    if ttc_s is None:
+    if ttb_s is None or ttb_s != ttb_s:
         return 0.0
-    if type(ttc_s) is float:  # the scorer's per-candidate call: no numpy round trip
-        if not -_INF < ttc_s < _INF:
-            return 0.0
-        return _interp3(ttc_s, (cfg.ttc_full_s, cfg.ttc_brake_s, cfg.ttc_warn_s),
-                        (1.0, cfg.brake_confidence, 0.0))
-    t = np.asarray(ttc_s, dtype=float)
-    c = np.interp(t, [cfg.ttc_full_s, cfg.ttc_brake_s, cfg.ttc_warn_s],
-                  [1.0, cfg.brake_confidence, 0.0], left=1.0, right=0.0)
-    c = np.where(np.isfinite(t), c, 0.0)
-    return float(c) if c.ndim == 0 else c
-
-
-def decel_confidence(required_mps2, config: RiskConfig = RiskConfig()):
-    """Step 6 of the ttc scorer: piecewise linear, non-decreasing in a_req / available."""
-    cfg = config
-    if type(required_mps2) is float:
-        if not -_INF < required_mps2 < _INF:
-            return 0.0
-        return _interp3(required_mps2 / cfg.available_decel_mps2,
-                        (cfg.decel_ratio_warn, cfg.decel_ratio_brake, cfg.decel_ratio_full),
-                        (0.0, cfg.brake_confidence, 1.0))
-    r = np.asarray(required_mps2, dtype=float) / cfg.available_decel_mps2
-    c = np.interp(r, [cfg.decel_ratio_warn, cfg.decel_ratio_brake, cfg.decel_ratio_full],
-                  [0.0, cfg.brake_confidence, 1.0], left=0.0, right=1.0)
-    c = np.where(np.isfinite(r), c, 0.0)
-    return float(c) if c.ndim == 0 else c
+    t = float(ttb_s)
+    if t >= cfg.fcw_lead_s:
+        return 0.0
+    if t >= cfg.partial_lead_s:
+        return cfg.brake_confidence * (cfg.fcw_lead_s - t) / (cfg.fcw_lead_s - cfg.partial_lead_s)
+    if t >= 0.0:
+        return cfg.full_confidence - (cfg.full_confidence - cfg.brake_confidence) * t / cfg.partial_lead_s
+    if t <= -cfg.full_overshoot_s:
+        return 1.0
+    return cfg.full_confidence + (1.0 - cfg.full_confidence) * (-t) / cfg.full_overshoot_s
 
 
 # -- scorers -------------------------------------------------------------------------------------
@@ -417,6 +496,8 @@ class TtcScorer(RiskScorer):
         self._last_c = 0.0
         self._last_t: float | None = None
         self._held: tuple = (None, None, RiskReason.NONE)  # target, ttc, reason behind _last_c
+        self._fcw_run = 0  # raw warning frames in a row
+        self._fcw_until: float | None = None  # the warning shows until this time
 
     @staticmethod
     def _ttc(r, rho, vc_fallback, a_eff):
@@ -436,22 +517,42 @@ class TtcScorer(RiskScorer):
         t = (1.0 / rho) if rho is not None and rho > 0 else None
         return t, t, None
 
+    def _ttb(self, r, vc, a, ttc):
+        """Step 6 (TTB) for one candidate; None when no collision is predicted."""
+        cfg = self.config
+        if ttc is None or ttc > cfg.ttc_warn_s:
+            return None
+        if r is None or vc is None:
+            return ttc - cfg.brake_delay_s - cfg.no_range_brake_margin_s
+        ttb = time_to_brake_s(r, vc, a, cfg.available_decel_mps2, cfg.brake_delay_s,
+                              cfg.standstill_margin_m)
+        return None if ttb == math.inf else ttb
+
     def evaluate(self, info: TrackInfo) -> tuple[float, float | None, RiskReason, dict]:
         """Steps 1-7 for one candidate: (confidence, TTC_eff reported, reason, details). The
-        confidence uses the conservative TTC (``details["ttc_conservative_s"]``), the reported
-        TTC is the best estimate (no sigma margin), both with the closing acceleration."""
+        decisions use the conservative closing rate (``details["ttb_s"]``, the time to brake),
+        the reported TTC is the best estimate (no sigma margin), both with the closing
+        acceleration."""
         cfg = self.config
         w_ov = min(1.0, info.corridor_overlap / cfg.corridor_full_overlap)
         a_meas = info.closing_accel_mps2
         a_std = info.closing_accel_std_mps2
-        a_eff = 0.0
-        if a_meas is not None and a_std is not None and abs(a_meas) >= cfg.closing_accel_min_sigma * a_std:
-            a_eff = a_meas
+        a_eff = a_rep = 0.0  # decisions / reported TTC (only a significant a_c: z >= z1)
+        if a_meas is not None and a_std is not None and a_meas > 0:
+            # closing faster only: a negative a_c is mostly our own braking, and counting it
+            # would call the threat gone while the brake that makes it so is still needed.
+            # Weighted by its significance z = a_c / sigma: 0 below min_sigma, all above
+            # full_sigma, linear between (no jump of TTB when z crosses a threshold)
+            z = a_meas / a_std if a_std > 0 else _INF
+            lo, hi = cfg.closing_accel_min_sigma, cfg.closing_accel_full_sigma
+            a_eff = a_meas * min(1.0, max(0.0, (z - lo) / (hi - lo)))
+            a_rep = a_meas if z >= hi else 0.0
         a_from_light = info.brake_light == "on" and cfg.brake_light_decel_mps2 > a_eff
         if a_from_light:
             a_eff = cfg.brake_light_decel_mps2
+        a_rep = max(a_rep, cfg.brake_light_decel_mps2 if info.brake_light == "on" else 0.0)
         r = info.range_m
-        # the closing rate rho = 1/TTC; for the confidence lowered by its uncertainty: a young or
+        # the closing rate rho = 1/TTC; for the decisions lowered by its uncertainty: a young or
         # noisy track has to show that it is closing before it counts. The reported TTC is the
         # best estimate (no margin).
         rho_best = None
@@ -463,32 +564,46 @@ class TtcScorer(RiskScorer):
                 rho_best is None and r is not None and (info.closing_speed_mps or 0.0) > 0):
             # not closing and not closing faster: no collision predicted (the common case)
             return 0.0, None, RiskReason.NONE, {"a_eff_mps2": a_eff, "overlap_weight": w_ov,
-                                                "brake_light_prior": a_from_light}
+                                                "brake_light_prior": a_from_light, "ttb_s": None}
         rho = None if rho_best is None else rho_best - cfg.rate_sigma_margin * (
             info.rate_std_per_s or 0.0 if info.rate_per_s is not None else 0.0)
         ttc, ttc_cv, vc = self._ttc(r, rho, info.closing_speed_mps, a_eff)
-        ttc_best = self._ttc(r, rho_best, info.closing_speed_mps, a_eff)[0]
-        c_ttc = ttc_confidence(ttc, cfg)
-        c_dec = 0.0
+        ttc_best = self._ttc(r, rho_best, info.closing_speed_mps, a_rep)[0]
+        ttb = self._ttb(r, vc, a_eff, ttc)
+        c = w_ov * brake_confidence_of_ttb(ttb, cfg)
         a_req = None
-        if ttc is not None and ttc <= cfg.ttc_warn_s and r is not None and vc is not None:
-            a_req = required_decel_mps2(r, vc, a_eff, cfg.actuation_delay_s, cfg.standstill_margin_m)
-            c_dec = decel_confidence(a_req, cfg)
-        c = w_ov * max(c_ttc, c_dec)
-        accel_matters = a_eff > 0 and (ttc_confidence(ttc_cv, cfg) < max(c_ttc, c_dec) - 1e-9)
+        if r is not None and vc is not None:
+            a_req = required_decel_now_mps2(r, vc, a_eff, cfg.brake_delay_s, cfg.standstill_margin_m)
+        accel_matters = False
+        if a_eff > 0 and c > 0:
+            ttb_cv = self._ttb(r, vc, 0.0, ttc_cv)
+            accel_matters = brake_confidence_of_ttb(ttb_cv, cfg) * w_ov < c - 1e-9
         reason = RiskReason.NONE if c <= 0 else (
             RiskReason.CLOSING_ACCEL if accel_matters else RiskReason.TTC)
-        details = {"a_eff_mps2": a_eff, "a_req_mps2": a_req, "c_ttc": c_ttc, "c_dec": c_dec,
+        details = {"a_eff_mps2": a_eff, "a_req_mps2": a_req, "ttb_s": ttb,
                    "overlap_weight": w_ov, "brake_light_prior": a_from_light,
                    "ttc_conservative_s": ttc}
-        ttc = ttc_best
-        return float(min(1.0, max(0.0, c))), ttc, reason, details
+        return float(min(1.0, max(0.0, c))), ttc_best, reason, details
+
+    def _warning(self, raw: bool, c: float, t: float) -> bool:
+        """Step 9: the forward collision warning's own debounce and hold."""
+        cfg = self.config
+        self._fcw_run = self._fcw_run + 1 if raw else 0
+        if self._fcw_run >= cfg.fcw_debounce_frames or c >= cfg.brake_confidence:
+            self._fcw_until = t + cfg.fcw_hold_s
+        return self._fcw_until is not None and t <= self._fcw_until
 
     def _assess(self, cands, t, k):
         cfg = self.config
         best = (0.0, None, RiskReason.NONE, {}, None)
+        fcw_raw, fcw_ttb = False, None
         for info in cands:
             c, ttc, reason, det = self.evaluate(info)
+            ttb = det.get("ttb_s")
+            if ttb is not None and ttb <= cfg.fcw_lead_s \
+                    and det["overlap_weight"] >= cfg.fcw_min_overlap_weight:
+                fcw_raw = True
+                fcw_ttb = ttb if fcw_ttb is None else min(fcw_ttb, ttb)
             if c > best[0] or (c == best[0] and c > 0 and ttc is not None
                                and (best[1] is None or ttc < best[1])):
                 best = (c, ttc, reason, det, info)
@@ -500,12 +615,14 @@ class TtcScorer(RiskScorer):
         c = max(c_deb, self._last_c - cfg.release_rate_per_s * dt)
         c = float(min(1.0, max(0.0, c)))
         self._last_c, self._last_t = c, t
+        warning = self._warning(fcw_raw, c, t)
         if c <= 0.0:
             self._held = (None, None, RiskReason.NONE)
             return RiskAssessment(0.0, None if tgt is None else ttc,
                                   None if tgt is None else tgt.track_id, RiskReason.NONE, True, t,
-                                  k, self.name, {"candidates": len(cands), "raw": c_raw})
-        det = dict(det, candidates=len(cands), raw=c_raw)
+                                  k, self.name, {"candidates": len(cands), "raw": c_raw,
+                                                 "fcw_ttb_s": fcw_ttb}, warning)
+        det = dict(det, candidates=len(cands), raw=c_raw, fcw_ttb_s=fcw_ttb)
         if c > c_deb + 1e-12 and self._held[0] is not None:
             # held up by the release limit: report what the confidence still stands for, with
             # that target's TTC of this frame (None once it is gone)
@@ -518,7 +635,7 @@ class TtcScorer(RiskScorer):
             if reason == RiskReason.NONE:
                 reason = RiskReason.TTC
             self._held = (target_id, ttc, reason)
-        return RiskAssessment(c, ttc, target_id, reason, True, t, k, self.name, det)
+        return RiskAssessment(c, ttc, target_id, reason, True, t, k, self.name, det, warning)
 
 
 SCORERS: dict[str, type[RiskScorer]] = {"ttc": TtcScorer, "paper": PaperScorer}

@@ -364,6 +364,8 @@ class RiskAssessment:
     frame_index: int = 0
     scorer: str = ""
     details: dict = field(default_factory=dict, compare=False)  # free-form, for overlays/logs
+    # forward collision warning: its own output with its own timing (vcas.risk, step 9)
+    warning: bool = False
 
     def __post_init__(self) -> None:
         if not math.isfinite(self.timestamp_s):
@@ -375,6 +377,9 @@ class RiskAssessment:
             raise ValueError(f"ttc_s must be None or a finite value >= 0, got {self.ttc_s!r}")
         if not self.valid and self.confidence != 0.0:
             raise ValueError("an invalid assessment must carry confidence 0")
+        if not isinstance(self.warning, (bool, np.bool_)):
+            raise ValueError(f"warning must be a bool, got {self.warning!r}")
+        object.__setattr__(self, "warning", bool(self.warning) and bool(self.valid))
         object.__setattr__(self, "reason", RiskReason(self.reason))
 
     @classmethod

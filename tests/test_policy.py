@@ -408,3 +408,72 @@ def test_property_higher_constant_confidence_never_gives_a_lower_steady_mode(c1,
     assert m_lo.mode <= m_hi.mode
     assert m_lo.target_decel_mps2 <= m_hi.target_decel_mps2 + 1e-9
     assert m_lo.pwm_duty_pct <= m_hi.pwm_duty_pct + 1e-9
+
+
+# -- forward collision warning ------------------------------------------------------------------
+def raw(c: float, t: float, warning: bool, reason=RiskReason.TTC) -> RiskAssessment:
+    return RiskAssessment(c, 2.0, 7, reason, True, t, warning=warning)
+
+
+@pytest.mark.parametrize("c", [0.0, 0.1, 0.3, 0.4 - 1e-6, 0.4, 0.4 + 1e-6, 0.45, 0.5])
+def test_warning_demands_warn_whatever_the_confidence_and_never_brakes(c):
+    cmd = BrakePolicy().update(raw(c, 0.0, True), 0.0)
+    assert cmd.mode is (M.PREFILL if c > 0.5 else M.WARN) and cmd.warning
+    assert cmd.target_decel_mps2 == 0.0 and cmd.pwm_duty_pct == 0.0
+    plain = BrakePolicy().update(raw(c, 0.0, False), 0.0)
+    assert plain.mode is expected_rising(c) and plain.warning is (plain.mode >= M.WARN)
+
+
+@pytest.mark.parametrize("c,mode", [(0.55, M.PREFILL), (0.61, M.PARTIAL), (0.81, M.FULL)])
+def test_warning_does_not_change_a_higher_stage(c, mode):
+    a, b = BrakePolicy(), BrakePolicy()
+    ca, cb = a.update(raw(c, 0.0, True), 0.0), b.update(raw(c, 0.0, False), 0.0)
+    assert ca.mode is cb.mode is mode and ca.warning and cb.warning
+    assert (ca.target_decel_mps2, ca.pwm_duty_pct) == (cb.target_decel_mps2, cb.pwm_duty_pct)
+
+
+def test_warning_is_held_for_the_hold_time_then_released():
+    p = BrakePolicy()
+    assert p.update(raw(0.0, 0.0, True), 0.0).warning
+    for t in (0.1, 0.5, CFG.min_hold_s - 0.01):
+        cmd = p.update(raw(0.0, t, False), t)
+        assert cmd.mode is M.WARN and cmd.warning
+    cmd = p.update(raw(0.0, CFG.min_hold_s, False), CFG.min_hold_s)
+    assert cmd.mode is M.NONE and not cmd.warning
+
+
+@pytest.mark.parametrize("kind", ["none", "invalid", "stale", "future"])
+def test_no_warning_from_bad_input(kind):
+    p = BrakePolicy()
+    assert p.update(raw(0.0, 0.0, True), 0.0).warning
+    t = 0.05
+    a = {"none": None, "invalid": RiskAssessment.invalid(t),
+         "stale": raw(0.0, t - CFG.max_age_s - 0.01, True),
+         "future": raw(0.0, t + 0.5, True)}[kind]
+    cmd = p.update(a, t)
+    assert cmd.mode is M.NONE and not cmd.warning and cmd.reason is BrakeReason.PERCEPTION_STALE
+    # an invalid assessment cannot carry a warning at all
+    assert not RiskAssessment(0.0, None, None, RiskReason.NONE, False, 0.0, warning=True).warning
+
+
+@settings(max_examples=150, deadline=None)
+@given(st.lists(st.tuples(st.floats(0.001, 0.2), st.floats(0.0, 1.0), st.booleans(),
+                          st.sampled_from(["ok", "ok", "ok", "stale", "none"])),
+                min_size=1, max_size=60))
+def test_property_warning_output_and_it_never_changes_the_brake(steps):
+    """BrakeCommand.warning is exactly "mode >= WARN"; bad input never warns; the warning flag
+    of the input changes nothing but the WARN stage (same deceleration, same duty)."""
+    with_w, without = BrakePolicy(), BrakePolicy()
+    t = 0.0
+    for dt, c, w, kind in steps:
+        t += dt
+        ts = t - CFG.max_age_s - 0.01 if kind == "stale" else t
+        a = None if kind == "none" else raw(c, ts, w)
+        b = None if kind == "none" else raw(c, ts, False)
+        cw, cn = with_w.update(a, t), without.update(b, t)
+        assert cw.warning is (cw.mode >= M.WARN)
+        if kind != "ok":
+            assert not cw.warning and cw.mode is M.NONE
+        assert cw.target_decel_mps2 == pytest.approx(cn.target_decel_mps2)
+        assert cw.pwm_duty_pct == pytest.approx(cn.pwm_duty_pct)
+        assert cw.mode >= cn.mode and (cw.mode == cn.mode or cw.mode is M.WARN)

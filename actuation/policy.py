@@ -29,12 +29,12 @@ Algorithm (all numbers are fields of :class:`PolicyConfig`; defaults in brackets
    dips for less than the hold time never releases the brake.
 5. **Target deceleration** per stage: NONE/WARN 0; PREFILL ``prefill_decel_mps2`` [0];
    PARTIAL linear in c from ``partial_min_decel_mps2`` [3] at T_BRAKE to ``partial_max_decel_mps2``
-   [6] at T_FULL (clipped); FULL ``full_decel_mps2`` [9].
+   [6] at T_FULL (clipped); FULL ``full_decel_mps2`` [10, the brake ECU's TARGET_DECEL limit].
 6. **Jerk limit** on the requested deceleration a (m/s^2) with dt = now_s - previous now_s::
 
        a_k = a_{k-1} + clip(a_target - a_{k-1}, -J_fall*dt, +J_rise*dt)
 
-   J_rise = ``decel_rise_mps3`` [100: 0 -> 9 m/s^2 in 90 ms, on top of the actuator's own lag;
+   J_rise = ``decel_rise_mps3`` [100: 0 -> 10 m/s^2 in 100 ms, on top of the actuator's own lag;
    the risk stage counts half of it in its brake delay], J_fall = ``decel_fall_mps3`` [20]. While a is still ramping
    down after the stage left PARTIAL, the CAN mode stays PARTIAL (a NONE request never carries a
    deceleration). Only step 1 releases without a ramp: on bad data, releasing at once is the
@@ -95,7 +95,7 @@ class PolicyConfig:
     prefill_decel_mps2: float = 0.0  # PREFILL asks for pressure, not deceleration
     partial_min_decel_mps2: float = 3.0  # PARTIAL at brake_confidence
     partial_max_decel_mps2: float = 6.0  # PARTIAL at full_confidence
-    full_decel_mps2: float = 9.0  # FULL (UN R152 asks >= 5; dry asphalt gives about 9..10)
+    full_decel_mps2: float = 10.0  # FULL: what the actuator gives on dry asphalt (UN R152 >= 5)
     decel_rise_mps3: float = 100.0  # jerk limit while the requested deceleration rises
     decel_fall_mps3: float = 20.0  # jerk limit while it falls (not on invalid/stale input)
     emergency_duty_pct: float = 100.0  # PWM duty of a brake-light emergency (FULL band)

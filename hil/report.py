@@ -15,7 +15,17 @@ Euro NCAP points per test (our reading of AEB Car-to-Car v3.0.2 as summarised in
         v_imp <  5 km/h -> 1.00,  < 15 -> 0.75,  < 30 -> 0.50,  < 40 -> 0.25,  else 0
 
 False-activation cases are not scored: they report ``false_activation`` (a PARTIAL or FULL
-request on the bus) instead.
+request on the bus) instead, and ``false_warning`` (any WARN or higher REQUEST_MODE frame: the
+forward collision warning is on the bus as REQUEST_MODE >= WARN, sent at once on a change, and as
+VCAS_HEARTBEAT FCW_ACTIVE every 100 ms).
+
+Warning and brake against the physical limit (:func:`physical_limit`): ``physical_limit_t_s`` is
+the latest time a full brake request still avoids contact with the bench's own actuator
+(firmware_sim.HydraulicParams: dead time 30 ms, first-order lag 120 ms, 10 m/s^2) and the
+scripted target, found by bisection on the unbraked approach; ``physical_limit_ttc_s`` the true
+TTC then; ``brake_before_limit_s`` = physical_limit_t_s - first_brake_t_s (how much earlier than
+the last possible moment the first PARTIAL/FULL frame was on the bus; negative = after it);
+``warning_lead_s`` = first_brake_t_s - first_warning_t_s.
 
 E2E fields: ``e2e_errors`` = CRC errors + REPEATED + WRONGSEQUENCE frames in the trace, over every
 E2E-protected message, judged from the DBC alone as an AUTOSAR Profile 2 receiver would
@@ -35,7 +45,7 @@ from pathlib import Path
 import numpy as np
 
 __all__ = ["ECU_STATE_NAMES", "POINT_BANDS", "build_report", "euro_ncap_points", "outcome_line",
-           "write_plot"]
+           "physical_limit", "write_plot"]
 
 #: (relative impact speed below, km/h) -> fraction of the test's points
 POINT_BANDS = ((5.0, 1.0), (15.0, 0.75), (30.0, 0.5), (40.0, 0.25))
@@ -56,6 +66,59 @@ def euro_ncap_points(family: str, rel_test_speed_kmh: float, collision: bool,
         if impact_speed_kmh < below:
             return pts
     return 0.0
+
+
+def _contact_if_braked_at(scn, t_req_s: float, dead_s: float, tau_s: float, a_max: float,
+                          dt_s: float) -> bool:
+    from hil.world import target_state
+
+    v = scn.ego_speed_mps
+    x = v * t_req_s  # unbraked until the request
+    t, a = t_req_s, 0.0
+    t_end = t_req_s + 30.0
+    while t < t_end:
+        tgt = target_state(scn, t)
+        if tgt.x_m - x <= 0.0:
+            return True
+        if v <= 0.0 or (v <= tgt.speed_mps and tgt.accel_mps2 >= 0.0):
+            return False  # stopped, or no longer closing on a target that does not slow down
+        if t >= t_req_s + dead_s:
+            a += (a_max - a) * (1.0 - math.exp(-dt_s / tau_s))
+        v_new = max(0.0, v - a * dt_s)
+        x += (v + v_new) / 2 * dt_s
+        v = v_new
+        t += dt_s
+    return False
+
+
+def physical_limit(scn, dead_s: float | None = None, tau_s: float | None = None,
+                   a_max: float | None = None, dt_s: float = 0.001) -> tuple[float, float | None] | None:
+    """(latest request time, true TTC then) that still avoids contact for an in-path scenario
+    with the bench's actuator (defaults: firmware_sim.HydraulicParams); None when braking at
+    t = 0 does not avoid it, or when not braking at all does (no limit)."""
+    from firmware_sim.limits import HydraulicParams
+
+    hp = HydraulicParams()
+    dead_s = hp.dead_time_s if dead_s is None else dead_s
+    tau_s = hp.tau_s if tau_s is None else tau_s
+    a_max = hp.max_decel_mps2 if a_max is None else a_max
+    if scn.lane_offset_m or scn.lane_change_m:
+        return None
+    hi = scn.duration_s
+    if _contact_if_braked_at(scn, 0.0, dead_s, tau_s, a_max, dt_s):
+        return None
+    if not _contact_if_braked_at(scn, hi, dead_s, tau_s, a_max, dt_s):
+        return None
+    lo = 0.0
+    while hi - lo > 0.002:
+        mid = (lo + hi) / 2
+        lo, hi = (lo, mid) if _contact_if_braked_at(scn, mid, dead_s, tau_s, a_max, dt_s) else (mid, hi)
+    from hil.world import target_state
+
+    tgt = target_state(scn, lo)
+    closing = scn.ego_speed_mps - tgt.speed_mps
+    gap = tgt.x_m - scn.ego_speed_mps * lo
+    return lo, (gap / closing if closing > 1e-6 else None)
 
 
 def _r(x, nd=3):
@@ -97,6 +160,7 @@ def build_report(*, scenario, opts, world, events, timeline, recorder, taps, req
             sent_total[aid] = sent_total.get(aid, 0) + n
     fw = events.first_warning
     fb = events.first_brake
+    limit = physical_limit(scn) if scn.expect_brake else None
     rep = {
         "scenario": scn.name,
         "family": scn.family,
@@ -120,6 +184,13 @@ def build_report(*, scenario, opts, world, events, timeline, recorder, taps, req
         "first_brake_t_s": _r(fb[0]) if fb else None,
         "brake_requested": brake_requested,
         "false_activation": false_activation,
+        # the forward collision warning (REQUEST_MODE >= WARN on the bus, FCW_ACTIVE in the
+        # heartbeat) against the first brake request and the physical limit (module docstring)
+        "false_warning": None if scn.expect_brake else fw is not None,
+        "warning_lead_s": _r(fb[0] - fw[0]) if (fw and fb) else None,
+        "physical_limit_t_s": _r(limit[0]) if limit else None,
+        "physical_limit_ttc_s": _r(limit[1]) if limit else None,
+        "brake_before_limit_s": _r(limit[0] - fb[0]) if (limit and fb) else None,
         "euro_ncap_points": points,
         "euro_ncap_max_points": 1.0 if points is not None else None,
         "max_request_mode": MODE_NAMES[events.max_mode],
@@ -262,10 +333,19 @@ def write_plot(path: str | Path, timeline, rep: dict) -> None:
     ax.set_ylabel("km/h")
     ax.set_xlabel("simulated time (s)")
     ax.legend(loc="upper right", fontsize=8)
+    # warning, first brake request and the physical limit on the one time axis of every panel
+    marks = [(rep.get("first_warning_t_s"), "orange", "--", "first warning (bus)"),
+             (rep.get("first_brake_t_s"), "C3", "-", "first brake request (bus)"),
+             (rep.get("physical_limit_t_s"), "k", ":", "physical limit (latest request)")]
     for a in axes:
         a.grid(alpha=0.3)
         if rep.get("collision_t_s") is not None:
             a.axvline(rep["collision_t_s"], color="r", alpha=0.5)
+        for tm, col, ls, lab in marks:
+            if tm is not None:
+                a.axvline(tm, color=col, ls=ls, lw=1.2, alpha=0.9,
+                          label=lab if a is axes[2] else None)
+    axes[2].legend(loc="upper left", fontsize=7)
     title = f"{rep['scenario']}: {rep['outcome']}"
     if rep["collision"]:
         title += f" at {rep['impact_speed_kmh']:.1f} km/h"

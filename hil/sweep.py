@@ -29,7 +29,10 @@ SUITES = ("euro-ncap",)
 
 _ROW_KEYS = ("scenario", "family", "outcome", "decided", "collision", "impact_speed_kmh", "min_gap_m",
              "first_warning_ttc_s", "first_brake_ttc_s", "false_activation", "euro_ncap_points",
-             "ecu_final_state", "e2e_errors", "sim_time_s", "wall_time_s", "trace", "plot")
+             "ecu_final_state", "e2e_errors", "sim_time_s", "wall_time_s", "trace", "plot",
+             # forward collision warning and last-moment braking (hil.report)
+             "first_warning_t_s", "first_brake_t_s", "warning_lead_s", "false_warning",
+             "physical_limit_t_s", "physical_limit_ttc_s", "brake_before_limit_s")
 
 
 def suite(name: str) -> list[Scenario]:
@@ -130,6 +133,7 @@ def summarize(rows: list[dict]) -> dict:
         "errors": sum(1 for r in rows if r.get("outcome") == "error"),
         "false_activation_cases": len(fa),
         "false_activations": sum(1 for r in fa if r.get("false_activation")),
+        "false_warnings": sum(1 for r in fa if r.get("false_warning")),
         "points": round(sum(r.get("euro_ncap_points") or 0.0 for r in scored), 3),
         "max_points": float(len(scored)),
     }

@@ -204,7 +204,7 @@ def test_release_after_hold_ramps_down_and_only_then_sends_none():
         p.update(ra(0.95, k / 1000), k / 1000)
     hold_ms = round(CFG.min_hold_s * 1000)
     ramp_ms = round(CFG.full_decel_mps2 / CFG.decel_fall_mps3 * 1000)
-    cmds = [p.update(ra(0.0, (1000 + j) / 1000), (1000 + j) / 1000) for j in range(1, 1500)]
+    cmds = [p.update(ra(0.0, (1000 + j) / 1000), (1000 + j) / 1000) for j in range(1, 1700)]
     for j, cmd in enumerate(cmds, start=1):
         if j < hold_ms:  # held: FULL and PWM on
             assert cmd.mode is M.FULL and cmd.pwm_duty_pct == 80.0, j
@@ -236,7 +236,8 @@ def test_full_to_partial_falls_at_the_fall_rate():
         if prev == pytest.approx(target):
             break
         k += 1
-    assert now == pytest.approx(t_demand + CFG.min_hold_s + (9.0 - target) / CFG.decel_fall_mps3, abs=0.002)
+    assert now == pytest.approx(t_demand + CFG.min_hold_s + (CFG.full_decel_mps2 - target)
+                                / CFG.decel_fall_mps3, abs=0.002)
 
 
 def test_partial_decel_is_linear_between_thresholds():

@@ -395,7 +395,7 @@ def test_closing_acceleration_and_brake_light_raise_the_confidence():
     assert c2 > c0 and d2["brake_light_prior"] and r2 == RiskReason.CLOSING_ACCEL
     # an insignificant acceleration (inside its noise) changes nothing, nor a negative one
     # (mostly our own braking: counting it would release the brake that makes it so)
-    c3 = s.evaluate(replace(base, closing_accel_mps2=0.49, closing_accel_std_mps2=1.0))[0]
+    c3 = s.evaluate(replace(base, closing_accel_mps2=0.29, closing_accel_std_mps2=1.0))[0]
     assert c3 == c0
     c5 = s.evaluate(replace(base, closing_accel_mps2=-5.0, closing_accel_std_mps2=0.1))[0]
     assert c5 == c0
@@ -409,7 +409,7 @@ def test_partial_overlap_weights_the_confidence():
     s = TtcScorer(RiskConfig(debounce_frames=1))
     full = s.evaluate(info(ttc_s=1.0, corridor_overlap=1.0))[0]
     part = s.evaluate(info(ttc_s=1.0, corridor_overlap=CFG.corridor_full_overlap / 2))[0]
-    assert part == pytest.approx(full / 2)
+    assert full > 0 and part == pytest.approx(full / 4)  # (overlap / full overlap)^2
 
 
 @settings(max_examples=300, deadline=None)

@@ -40,12 +40,16 @@ Scorer ``ttc`` (default): last-moment braking and a forward collision warning
     costs v*tau of distance once settled; half the policy's jerk-limited ramp to full).
 
     1. Candidates as above (target roles only), each weighted by
-       w_ov = clip(overlap / corridor_full_overlap, 0, 1).
+       w_ov = clip(overlap / corridor_full_overlap, 0, 1)^2 (squared: a car passed in the next
+       lane, its box cut by the tile edge, covers the near corridor's edge in the image).
     2. Closing acceleration a_eff = a_c * clip((z - z0) / (z1 - z0), 0, 1) with z = a_c / sigma(a_c)
        the range filter's estimate and its significance, z0 = closing_accel_min_sigma,
        z1 = closing_accel_full_sigma; 0 for a_c <= 0 (never negative: a closing deceleration is mostly our own braking, and
        counting it would call the threat gone while the brake that makes it so is needed); with the brake light "on", at least brake_light_decel_mps2 (the light is
        evidence of deceleration before the range filter can see it).
+    2b. Memory per track, while the confidence is at brake level: a_eff(t) >= a_eff(t - dt) -
+       closing_accel_release_mps3 * dt. Once we brake, our own deceleration cancels the lead's in a_c; without the memory the lead's
+       braking would vanish from the prediction the moment our brake starts to act.
     3. Closing rate rho_eff = rho - rate_sigma_margin * sigma_rho (rho the fused 1/TTC of scale
        and range, vcas.motion: a young or noisy track must first show it is closing); closing
        speed v_c = r * rho_eff. (The TTC reported in the assessment is the best estimate, from
@@ -84,7 +88,10 @@ Scorer ``ttc`` (default): last-moment braking and a forward collision warning
     8. Temporal: rise debounce c_deb(t) = min of the last debounce_frames raw values (a single
        noisy frame cannot brake), release rate limit c(t) >= c(t-1) - release_rate_per_s * dt.
     9. Forward collision warning (``RiskAssessment.warning``, its own output): raw when a
-       candidate with w_ov >= fcw_min_overlap_weight has TTB <= fcw_lead_s (the time a driver
+       candidate with w_ov >= fcw_min_overlap_weight has TTB <= fcw_lead_s, its TTB computed with
+       a_c only where significant (z >= z1, as the reported TTC; no memory), and its lateral
+       position |y| <= ego_width_m / 2 + corridor_margin_m + fcw_target_half_width_m (a car
+       passed in the next lane covers the near corridor in the image) (the time a driver
        needs, 1.2 s, plus partial_lead_s and a margin before the first brake request) and
        TTC_eff <= ttc_warn_s; on after fcw_debounce_frames raw frames in a row, or at once while
        the confidence is >= brake_confidence (a brake request always warns); off once neither
@@ -153,11 +160,15 @@ class RiskConfig:
     full_overshoot_s: float = 0.25  # confidence 1 this long after the last moment
     no_range_brake_margin_s: float = 0.8  # without a range: TTB = TTC_eff - T - this
     fcw_lead_s: float = 2.4  # warning at TTB <= this: 1.2 s driver reaction + partial lead
-    fcw_min_overlap_weight: float = 0.5  # a candidate must be at least this much in the path
+    fcw_min_overlap_weight: float = 1.0  # a candidate must be at least this much in the path
+    # ... and its centre within the corridor's half width plus this (a car passed in the next
+    # lane, cut by the tile edge, can cover the near corridor in the image)
+    fcw_target_half_width_m: float = 0.45
     fcw_debounce_frames: int = 2  # raw warning frames in a row before it shows
     fcw_hold_s: float = 1.0  # the warning stays this long after its last cause
-    closing_accel_min_sigma: float = 0.5  # a_c counts from this many std ...
-    closing_accel_full_sigma: float = 1.5  # ... fully from this many (linear between)
+    closing_accel_min_sigma: float = 0.3  # a_c counts from this many std ...
+    closing_accel_full_sigma: float = 1.0  # ... fully from this many (linear between)
+    closing_accel_release_mps3: float = 2.0  # a_eff seen falls at most this fast (step 2b)
     rate_sigma_margin: float = 1.0  # closing rate used = rho - this many std (young tracks wait)
     brake_light_decel_mps2: float = 2.0  # assumed closing acceleration behind a lit brake light
     debounce_frames: int = 3  # rise debounce (frames)
@@ -197,12 +208,13 @@ class RiskConfig:
         if not 0 <= self.fcw_min_overlap_weight <= 1:
             raise ValueError("fcw_min_overlap_weight must lie in [0, 1]")
         for k in ("available_decel_mps2", "paper_accel_full_kmh", "release_rate_per_s",
-                  "ttc_warn_s", "full_overshoot_s"):
+                  "ttc_warn_s", "full_overshoot_s", "closing_accel_release_mps3"):
             if getattr(self, k) <= 0:
                 raise ValueError(f"{k} must be > 0")
         for k in ("decision_delay_s", "brake_dead_time_s", "brake_lag_s", "brake_ramp_s",
                   "standstill_margin_m", "brake_light_decel_mps2", "brake_light_near_m",
-                  "rate_sigma_margin", "no_range_brake_margin_s", "fcw_hold_s"):
+                  "rate_sigma_margin", "no_range_brake_margin_s", "fcw_hold_s",
+                  "fcw_target_half_width_m"):
             if getattr(self, k) < 0:
                 raise ValueError(f"{k} must be >= 0")
         for k, lo in (("max_coast_frames", 0), ("debounce_frames", 1), ("fcw_debounce_frames", 1)):
@@ -497,6 +509,7 @@ class TtcScorer(RiskScorer):
         self._last_t: float | None = None
         self._held: tuple = (None, None, RiskReason.NONE)  # target, ttc, reason behind _last_c
         self._fcw_run = 0  # raw warning frames in a row
+        self._a_mem: dict[int, tuple[float, float]] = {}  # track -> (a_eff, time) step 2b
         self._fcw_until: float | None = None  # the warning shows until this time
 
     @staticmethod
@@ -528,13 +541,14 @@ class TtcScorer(RiskScorer):
                               cfg.standstill_margin_m)
         return None if ttb == math.inf else ttb
 
-    def evaluate(self, info: TrackInfo) -> tuple[float, float | None, RiskReason, dict]:
+    def evaluate(self, info: TrackInfo, a_floor_mps2: float = 0.0
+                 ) -> tuple[float, float | None, RiskReason, dict]:
         """Steps 1-7 for one candidate: (confidence, TTC_eff reported, reason, details). The
         decisions use the conservative closing rate (``details["ttb_s"]``, the time to brake),
         the reported TTC is the best estimate (no sigma margin), both with the closing
         acceleration."""
         cfg = self.config
-        w_ov = min(1.0, info.corridor_overlap / cfg.corridor_full_overlap)
+        w_ov = min(1.0, info.corridor_overlap / cfg.corridor_full_overlap) ** 2
         a_meas = info.closing_accel_mps2
         a_std = info.closing_accel_std_mps2
         a_eff = a_rep = 0.0  # decisions / reported TTC (only a significant a_c: z >= z1)
@@ -551,6 +565,7 @@ class TtcScorer(RiskScorer):
         if a_from_light:
             a_eff = cfg.brake_light_decel_mps2
         a_rep = max(a_rep, cfg.brake_light_decel_mps2 if info.brake_light == "on" else 0.0)
+        a_eff = max(a_eff, a_floor_mps2)  # the lead's braking seen before ours masked it
         r = info.range_m
         # the closing rate rho = 1/TTC; for the decisions lowered by its uncertainty: a young or
         # noisy track has to show that it is closing before it counts. The reported TTC is the
@@ -564,12 +579,17 @@ class TtcScorer(RiskScorer):
                 rho_best is None and r is not None and (info.closing_speed_mps or 0.0) > 0):
             # not closing and not closing faster: no collision predicted (the common case)
             return 0.0, None, RiskReason.NONE, {"a_eff_mps2": a_eff, "overlap_weight": w_ov,
-                                                "brake_light_prior": a_from_light, "ttb_s": None}
+                                                "brake_light_prior": a_from_light, "ttb_s": None,
+                                                "ttb_fcw_s": None}
         rho = None if rho_best is None else rho_best - cfg.rate_sigma_margin * (
             info.rate_std_per_s or 0.0 if info.rate_per_s is not None else 0.0)
         ttc, ttc_cv, vc = self._ttc(r, rho, info.closing_speed_mps, a_eff)
         ttc_best = self._ttc(r, rho_best, info.closing_speed_mps, a_rep)[0]
         ttb = self._ttb(r, vc, a_eff, ttc)
+        # the warning (step 9) counts only a significant closing acceleration: a driver warned
+        # by noise learns to ignore the warning
+        ttb_fcw = ttb if a_rep >= a_eff else self._ttb(
+            r, vc, a_rep, self._ttc(r, rho, info.closing_speed_mps, a_rep)[0])
         c = w_ov * brake_confidence_of_ttb(ttb, cfg)
         a_req = None
         if r is not None and vc is not None:
@@ -580,7 +600,7 @@ class TtcScorer(RiskScorer):
             accel_matters = brake_confidence_of_ttb(ttb_cv, cfg) * w_ov < c - 1e-9
         reason = RiskReason.NONE if c <= 0 else (
             RiskReason.CLOSING_ACCEL if accel_matters else RiskReason.TTC)
-        details = {"a_eff_mps2": a_eff, "a_req_mps2": a_req, "ttb_s": ttb,
+        details = {"a_eff_mps2": a_eff, "a_req_mps2": a_req, "ttb_s": ttb, "ttb_fcw_s": ttb_fcw,
                    "overlap_weight": w_ov, "brake_light_prior": a_from_light,
                    "ttc_conservative_s": ttc}
         return float(min(1.0, max(0.0, c))), ttc_best, reason, details
@@ -597,17 +617,27 @@ class TtcScorer(RiskScorer):
         cfg = self.config
         best = (0.0, None, RiskReason.NONE, {}, None)
         fcw_raw, fcw_ttb = False, None
+        mem, rate = self._a_mem, cfg.closing_accel_release_mps3
+        fcw_lateral_m = cfg.ego_width_m / 2 + cfg.corridor_margin_m + cfg.fcw_target_half_width_m
         for info in cands:
-            c, ttc, reason, det = self.evaluate(info)
-            ttb = det.get("ttb_s")
+            a0, t0 = mem.get(info.track_id, (0.0, t))
+            # only while braking: before, a_c is the lead's own and held noise would only warn
+            floor = max(0.0, a0 - rate * max(0.0, t - t0)) \
+                if self._last_c >= cfg.brake_confidence else 0.0
+            c, ttc, reason, det = self.evaluate(info, floor)
+            mem[info.track_id] = (det["a_eff_mps2"], t)
+            ttb = det.get("ttb_fcw_s")
             if ttb is not None and ttb <= cfg.fcw_lead_s \
-                    and det["overlap_weight"] >= cfg.fcw_min_overlap_weight:
+                    and det["overlap_weight"] >= cfg.fcw_min_overlap_weight \
+                    and (info.lateral_m is None or abs(info.lateral_m) <= fcw_lateral_m):
                 fcw_raw = True
                 fcw_ttb = ttb if fcw_ttb is None else min(fcw_ttb, ttb)
             if c > best[0] or (c == best[0] and c > 0 and ttc is not None
                                and (best[1] is None or ttc < best[1])):
                 best = (c, ttc, reason, det, info)
         c_raw, ttc, reason, det, tgt = best
+        for tid in [i for i in mem if mem[i][1] < t]:  # tracks no longer candidates
+            del mem[tid]
         # 8. temporal: rise debounce + release rate limit
         self._raw.append(c_raw)
         c_deb = min(self._raw) if len(self._raw) == self._raw.maxlen else 0.0

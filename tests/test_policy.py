@@ -208,6 +208,8 @@ def test_release_after_hold_ramps_down_and_only_then_sends_none():
     for j, cmd in enumerate(cmds, start=1):
         if j < hold_ms:  # held: FULL and PWM on
             assert cmd.mode is M.FULL and cmd.pwm_duty_pct == 80.0, j
+        elif j == hold_ms + ramp_ms - 1:  # the ramp's last step: 0 or one step above, by rounding
+            assert cmd.target_decel_mps2 <= CFG.decel_fall_mps3 * 0.001 + 1e-9
         elif j < hold_ms + ramp_ms:  # stage NONE: PWM off at once, CAN ramps the brake off
             assert cmd.pwm_duty_pct == 0.0, j
             assert cmd.mode is M.PARTIAL and cmd.target_decel_mps2 > 0, j

@@ -113,3 +113,22 @@ def test_policy_to_bus_warning_then_brake(db, buses):
         assert {f for t, f in fcw if t > 0.335 + 0.1} == {"OFF"}
     finally:
         req.stop()
+
+
+def test_overlay_shows_the_forward_collision_warning():
+    import numpy as np
+
+    from vcas.overlay import banner_for, draw_overlay
+    from vcas.ingest import stitch
+
+    calm = RiskAssessment(0.1, 2.6, 1, RiskReason.TTC, True, 0.0)
+    warn = RiskAssessment(0.1, 2.6, 1, RiskReason.TTC, True, 0.0, warning=True)
+    brake = RiskAssessment(0.7, 1.0, 1, RiskReason.TTC, True, 0.0, warning=True)
+    assert banner_for(calm) is None
+    assert banner_for(warn)[0] == "FORWARD COLLISION WARNING  TTC 2.6 s"
+    assert banner_for(brake)[0].startswith("BRAKE")  # braking outranks the warning
+    assert banner_for(RiskAssessment.invalid(0.0))[0].startswith("PERCEPTION INVALID")
+    frame = stitch([np.zeros((90, 160, 3), np.uint8)] * 3, (160, 90), 0.0, 0)
+    img_warn = draw_overlay(frame, risk=warn)
+    img_calm = draw_overlay(frame, risk=calm)
+    assert (img_warn != img_calm).any()  # the banner is drawn

@@ -69,8 +69,8 @@ def _fmt(value: Any, fmt: str, unit: str) -> str | None:
 
 
 def banner_for(risk: RiskAssessment | None) -> tuple[str, tuple[int, int, int]] | None:
-    """The banner a risk assessment calls for: BRAKE above the paper's 60 %, a warning above
-    30 %, nothing otherwise (and nothing for an invalid assessment, which never brakes)."""
+    """The banner a risk assessment calls for: BRAKE above the paper's 60 %, FORWARD COLLISION
+    WARNING while the assessment's ``warning`` is on, a warning above 30 %, nothing otherwise (and nothing for an invalid assessment, which never brakes)."""
     if risk is None:
         return None
     if not risk.valid:
@@ -80,6 +80,9 @@ def banner_for(risk: RiskAssessment | None) -> tuple[str, tuple[int, int, int]] 
     pct = f"{risk.confidence * 100:.0f} %"
     if risk.confidence > BANNER_BRAKE_CONFIDENCE:
         return (f"BRAKE - COLLISION RISK {pct}{ttc}", _RED)
+    if risk.warning:
+        # the forward collision warning (vcas.risk, step 9): its own output and timing
+        return (f"FORWARD COLLISION WARNING{ttc}", _AMBER)
     if risk.confidence > BANNER_WARN_CONFIDENCE:
         return (f"WARNING - collision risk {pct}{ttc}", _AMBER)
     return None

@@ -314,9 +314,10 @@ def test_ttb_is_monotone_in_range_closing_speed_and_acceleration(r, v, a, dr, dv
     more time to brake (so never a lower confidence)."""
     A, T, m = 9.0, 0.315, 0.5
     base = time_to_brake_s(r, v, a, A, T, m)
-    assert time_to_brake_s(r + dr, v, a, A, T, m) >= base - 1e-9
-    assert time_to_brake_s(r, v + dv, a, A, T, m) <= base + 1e-9
-    assert time_to_brake_s(r, v, a + da, A, T, m) <= base + 1e-9
+    tol = 1e-9 * max(1.0, abs(base)) if math.isfinite(base) else 0.0  # rounding, relative
+    assert time_to_brake_s(r + dr, v, a, A, T, m) >= base - tol
+    assert time_to_brake_s(r, v + dv, a, A, T, m) <= base + tol
+    assert time_to_brake_s(r, v, a + da, A, T, m) <= base + tol
     assert base >= -T
 
 

@@ -76,6 +76,9 @@ Scorer ``ttc`` (default): last-moment braking and a forward collision warning
        itself first); TTB = -T when K <= 0 while closing, or A <= a (too late already). TTB falls 1:1 with time while the motion stays as it is, and
        a_req >= A exactly when TTB <= 0. Without a range: TTB = TTC_eff - T -
        no_range_brake_margin_s.
+    6b. Near floor: a closing candidate (v_c > 0, TTC_eff <= ttc_warn_s) at r <= near_range_m
+       gets TTB <= partial_lead_s / 2 (PARTIAL, c halfway to FULL): closer, the box bottom leaves the image and range
+       and closing speed jump; at low closing speeds the last moment lies in that blind zone.
     7. Brake confidence, piecewise linear and non-increasing in TTB::
 
            TTB >= fcw_lead_s: 0;  partial_lead_s: brake_confidence (0.6);  0: full_confidence
@@ -85,6 +88,11 @@ Scorer ``ttc`` (default): last-moment braking and a forward collision warning
        linear in c) from TTB = partial_lead_s, FULL (9 m/s^2) at the last moment TTB = 0.
        c_i = w_ov * c(TTB_i); the target is the candidate with the largest c_i; reason TTC, or
        CLOSING_ACCEL where a_eff > 0 made the difference.
+    7b. Held threat: while the shown confidence is >= ttb_hold_confidence, a track's TTB may
+       rise at most ttb_rise_per_s (s per s; it falls 1 s/s by itself): TTB(t) <= TTB(t - dt) +
+       (ttb_rise_per_s - 1) dt. Close ahead the box leaves the image (range and closing speed
+       jump for a few frames), and once we brake the threat seems to go away because of our
+       own braking; neither may release the brake at once.
     8. Temporal: rise debounce c_deb(t) = min of the last debounce_frames raw values (a single
        noisy frame cannot brake), release rate limit c(t) >= c(t-1) - release_rate_per_s * dt.
     9. Forward collision warning (``RiskAssessment.warning``, its own output): raw when a
@@ -157,6 +165,11 @@ class RiskConfig:
     brake_ramp_s: float = 0.045  # half the policy's jerk-limited rise to A (9 / 100 m/s^3)
     standstill_margin_m: float = 0.5  # gap to keep when stopped
     partial_lead_s: float = 0.2  # PARTIAL this long before the last moment (staging)
+    # step 6b: closer than this the box bottom leaves the image (default rig) and range and
+    # closing speed become unreliable: a closing in-path object gets at least PARTIAL here
+    near_range_m: float = 3.5
+    ttb_hold_confidence: float = 0.4  # step 7b: from this shown confidence on, TTB is held ...
+    ttb_rise_per_s: float = 1.5  # ... and may rise at most this fast (it falls 1 s/s by itself)
     full_overshoot_s: float = 0.25  # confidence 1 this long after the last moment
     no_range_brake_margin_s: float = 0.8  # without a range: TTB = TTC_eff - T - this
     fcw_lead_s: float = 2.4  # warning at TTB <= this: 1.2 s driver reaction + partial lead
@@ -208,7 +221,8 @@ class RiskConfig:
         if not 0 <= self.fcw_min_overlap_weight <= 1:
             raise ValueError("fcw_min_overlap_weight must lie in [0, 1]")
         for k in ("available_decel_mps2", "paper_accel_full_kmh", "release_rate_per_s",
-                  "ttc_warn_s", "full_overshoot_s", "closing_accel_release_mps3"):
+                  "ttc_warn_s", "full_overshoot_s", "closing_accel_release_mps3",
+                  "ttb_hold_confidence", "ttb_rise_per_s", "near_range_m"):
             if getattr(self, k) <= 0:
                 raise ValueError(f"{k} must be > 0")
         for k in ("decision_delay_s", "brake_dead_time_s", "brake_lag_s", "brake_ramp_s",
@@ -510,6 +524,7 @@ class TtcScorer(RiskScorer):
         self._held: tuple = (None, None, RiskReason.NONE)  # target, ttc, reason behind _last_c
         self._fcw_run = 0  # raw warning frames in a row
         self._a_mem: dict[int, tuple[float, float]] = {}  # track -> (a_eff, time) step 2b
+        self._ttb_mem: dict[int, tuple[float, float]] = {}  # track -> (TTB, time) step 7b
         self._fcw_until: float | None = None  # the warning shows until this time
 
     @staticmethod
@@ -541,7 +556,7 @@ class TtcScorer(RiskScorer):
                               cfg.standstill_margin_m)
         return None if ttb == math.inf else ttb
 
-    def evaluate(self, info: TrackInfo, a_floor_mps2: float = 0.0
+    def evaluate(self, info: TrackInfo, a_floor_mps2: float = 0.0, ttb_cap_s: float | None = None
                  ) -> tuple[float, float | None, RiskReason, dict]:
         """Steps 1-7 for one candidate: (confidence, TTC_eff reported, reason, details). The
         decisions use the conservative closing rate (``details["ttb_s"]``, the time to brake),
@@ -575,7 +590,7 @@ class TtcScorer(RiskScorer):
             rho_best = info.rate_per_s
         elif info.ttc_s is not None:
             rho_best = 1.0 / max(info.ttc_s, 1e-3)
-        if a_eff <= 0 and (rho_best is None or rho_best <= 0) and not (
+        if ttb_cap_s is None and a_eff <= 0 and (rho_best is None or rho_best <= 0) and not (
                 rho_best is None and r is not None and (info.closing_speed_mps or 0.0) > 0):
             # not closing and not closing faster: no collision predicted (the common case)
             return 0.0, None, RiskReason.NONE, {"a_eff_mps2": a_eff, "overlap_weight": w_ov,
@@ -586,6 +601,11 @@ class TtcScorer(RiskScorer):
         ttc, ttc_cv, vc = self._ttc(r, rho, info.closing_speed_mps, a_eff)
         ttc_best = self._ttc(r, rho_best, info.closing_speed_mps, a_rep)[0]
         ttb = self._ttb(r, vc, a_eff, ttc)
+        if ttb is not None and r is not None and vc is not None and vc > 0 \
+                and r <= cfg.near_range_m and ttb > cfg.partial_lead_s / 2:
+            ttb = cfg.partial_lead_s / 2  # step 6b: PARTIAL before perception goes blind
+        if ttb_cap_s is not None and (ttb is None or ttb > ttb_cap_s):
+            ttb = ttb_cap_s  # step 7b: held while a threat is shown
         # the warning (step 9) counts only a significant closing acceleration: a driver warned
         # by noise learns to ignore the warning
         ttb_fcw = ttb if a_rep >= a_eff else self._ttb(
@@ -624,8 +644,14 @@ class TtcScorer(RiskScorer):
             # only while braking: before, a_c is the lead's own and held noise would only warn
             floor = max(0.0, a0 - rate * max(0.0, t - t0)) \
                 if self._last_c >= cfg.brake_confidence else 0.0
-            c, ttc, reason, det = self.evaluate(info, floor)
+            held = self._ttb_mem.get(info.track_id) if self._last_c >= cfg.ttb_hold_confidence else None
+            cap = None if held is None else held[0] + (cfg.ttb_rise_per_s - 1.0) * max(0.0, t - held[1])
+            c, ttc, reason, det = self.evaluate(info, floor, cap)
             mem[info.track_id] = (det["a_eff_mps2"], t)
+            if det.get("ttb_s") is not None:
+                self._ttb_mem[info.track_id] = (det["ttb_s"], t)
+            else:
+                self._ttb_mem.pop(info.track_id, None)
             ttb = det.get("ttb_fcw_s")
             if ttb is not None and ttb <= cfg.fcw_lead_s \
                     and det["overlap_weight"] >= cfg.fcw_min_overlap_weight \
@@ -638,6 +664,7 @@ class TtcScorer(RiskScorer):
         c_raw, ttc, reason, det, tgt = best
         for tid in [i for i in mem if mem[i][1] < t]:  # tracks no longer candidates
             del mem[tid]
+            self._ttb_mem.pop(tid, None)
         # 8. temporal: rise debounce + release rate limit
         self._raw.append(c_raw)
         c_deb = min(self._raw) if len(self._raw) == self._raw.maxlen else 0.0

@@ -89,7 +89,8 @@ Scorer ``ttc`` (default): last-moment braking and a forward collision warning
        c_i = w_ov * c(TTB_i); the target is the candidate with the largest c_i; reason TTC, or
        CLOSING_ACCEL where a_eff > 0 made the difference.
     7b. Held threat: while the shown confidence is >= ttb_hold_confidence, a track's TTB may
-       rise at most ttb_rise_per_s (s per s; it falls 1 s/s by itself): TTB(t) <= TTB(t - dt) +
+       rise at most ttb_rise_per_s (s per s; it falls 1 s/s by itself; 1 = held at its minimum
+       until the threat is no longer shown): TTB(t) <= TTB(t - dt) +
        (ttb_rise_per_s - 1) dt. Close ahead the box leaves the image (range and closing speed
        jump for a few frames), and once we brake the threat seems to go away because of our
        own braking; neither may release the brake at once.
@@ -169,7 +170,7 @@ class RiskConfig:
     # closing speed become unreliable: a closing in-path object gets at least PARTIAL here
     near_range_m: float = 3.5
     ttb_hold_confidence: float = 0.4  # step 7b: from this shown confidence on, TTB is held ...
-    ttb_rise_per_s: float = 1.5  # ... and may rise at most this fast (it falls 1 s/s by itself)
+    ttb_rise_per_s: float = 1.0  # ... and may rise at most this fast (1: held at its minimum)
     full_overshoot_s: float = 0.25  # confidence 1 this long after the last moment
     no_range_brake_margin_s: float = 0.8  # without a range: TTB = TTC_eff - T - this
     fcw_lead_s: float = 2.4  # warning at TTB <= this: 1.2 s driver reaction + partial lead

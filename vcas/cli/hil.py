@@ -86,7 +86,7 @@ def _common(p: argparse.ArgumentParser) -> None:
     p.add_argument("--config", type=Path, default=None, metavar="FILE",
                    help="vcas TOML config ([risk], [policy], [supervisor], [tracker], ...)")
     p.add_argument("--param", action="append", default=[], metavar="SECTION.KEY=VALUE",
-                   help="override one config value, e.g. risk.ttc_brake_s=1.6 (repeatable)")
+                   help="override one config value, e.g. risk.fcw_lead_s=2.4 (repeatable)")
     p.add_argument("--bench", action="append", default=[], metavar="KEY=VALUE",
                    help="bench parameter, e.g. sensor.latency_s=0.08 or ecu_tick_s=0.001")
 

@@ -767,11 +767,13 @@ def check_ramp_frames(db, frames, pwm, sup, timestamps=True):
             candidates = (duty_at(t - 1e-6), duty_at(t), duty_at(t + 0.001))
             assert min(abs(d["PWM_DUTY"] - c) for c in candidates) <= 0.5, t
         # release: the hold counts from the last evaluation that still demanded FULL (the tick at
-        # 1.999 s, just before the c = 0 frame at 2.0 s), then the 9 m/s^2 / 20 m/s^3 ramp
+        # 1.999 s, just before the c = 0 frame at 2.0 s), then the full_decel / decel_fall ramp
         t_stage_none = 1.999 + PolicyConfig().min_hold_s
         assert [t for t, d in req if d["PWM_DUTY"] == 0 and t > 2.0][0] == pytest.approx(t_stage_none, abs=1e-9)
         ramp_end = [t for t, d in req if d["REQUEST_MODE"] == "NONE" and t > 2.0][0]
-        assert ramp_end == pytest.approx(t_stage_none + 9.0 / 20.0, abs=0.002)
+        pc = PolicyConfig()
+        assert ramp_end == pytest.approx(t_stage_none + pc.full_decel_mps2 / pc.decel_fall_mps3,
+                                         abs=0.002)
     duties = [d for _, d in pwm.trace]
     assert duties[-1] == 0.0 and max(duties) == 100.0
     hb = decode_all(db, frames, "VCAS_HEARTBEAT")

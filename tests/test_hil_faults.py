@@ -5,6 +5,8 @@ from __future__ import annotations
 
 import can
 import pytest
+
+from firmware_sim.limits import EcuLimits
 from cantools.autosar import compute_profile2_crc
 
 from hil.faults import FaultError, TapBus, parse_fault, parse_faults
@@ -458,8 +460,11 @@ def test_counter_faults_latch_ecu_fault_and_degrade_the_can_path(tmp_path, db, f
     fault_t = [t for t, s in st if s == "FAULT"]
     assert fault_t and t0 < fault_t[0] < t0 + 0.1  # 4 bad sequences in a window of 8 frames
     assert all(s == "FAULT" for t, s in st if t >= fault_t[0])  # latched
+    # the ECU's own fallback ramp from a FULL request (10 m/s^2 at 20 m/s^3: 0.5 s)
+    lim = EcuLimits()
+    ramp_s = lim.target_decel_max_mps2 / lim.fallback_ramp_down_mps3
     decel_after = [float(s["ACTUAL_DECEL"]) for t, n, s in frames
-                   if n == "BRAKE_ECU_STATUS" and t > fault_t[0] + 0.3]
+                   if n == "BRAKE_ECU_STATUS" and t > fault_t[0] + ramp_s + 0.05]
     assert max(decel_after) == 0.0
     hb = [(t, s) for t, n, s in frames if n == "VCAS_HEARTBEAT" and t > fault_t[0] + 0.11]
     assert hb and all(str(s["FAULT_CODE"]) == "ECU_FAULT" and str(s["CAN_DEGRADED"]) == "DEGRADED"

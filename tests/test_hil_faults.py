@@ -5,10 +5,9 @@ from __future__ import annotations
 
 import can
 import pytest
-
-from firmware_sim.limits import EcuLimits
 from cantools.autosar import compute_profile2_crc
 
+from firmware_sim.limits import EcuLimits
 from hil.faults import FaultError, TapBus, parse_fault, parse_faults
 from hil.report import outcome_line
 from hil.runner import RunOptions, run

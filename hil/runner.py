@@ -245,6 +245,14 @@ class _End:
                 self.stop_at = t + self.bench.settle_s
         return self.stop_at is not None and t >= self.stop_at - 1e-9
 
+    def is_decided(self) -> bool:
+        """For the report: decided during the run, or by the state the run ended in (past
+        duration_s a run also ends when the ego is no longer closing, which can be the very step
+        in which it came to a stop, before :meth:`decided` saw it)."""
+        if self.stop_at is not None or not self.scn.expect_brake:
+            return True
+        return self.world.collision or _outcome_decided(self.scn, self.world)
+
 
 class _Bench:
     """The parts of one run and the three phases that use them: closed loop, tail, report."""
@@ -429,8 +437,7 @@ class _Bench:
             db=db, t_end_s=self.t_end, frames_processed=self.perception.frames,
             wall_s=time.perf_counter() - wall0, loop_wall_s=self.loop_wall_s,
             loop_cpu_s=self.loop_cpu_s, channel=self.bus.channel, sent=sent,
-            camera=self.camera, decided=self.end.stop_at is not None
-            or not opts.scenario.expect_brake)
+            camera=self.camera, decided=self.end.is_decided())
         # a timed fault the run never reached, or @brake without a brake request
         report["faults_not_fired"] = opts.faults.not_fired(self.t_end, self.gw_bus.armed())
         report["realtime_slip_s"] = round(self.pacer.slipped_s, 4) if self.realtime else None

@@ -61,7 +61,7 @@ class Events:
         self.hb_faults[fc] = self.hb_faults.get(fc, 0) + 1
         ss = int(sig["SYSTEM_STATE"])
         self.hb_system[ss] = self.hb_system.get(ss, 0) + 1
-        for flag in ("PERCEPTION_STALE", "ECU_LOST", "CAN_DEGRADED", "PWM_ACTIVE"):
+        for flag in ("PERCEPTION_STALE", "ECU_LOST", "CAN_DEGRADED", "PWM_ACTIVE", "FCW_ACTIVE"):
             if int(sig[flag]):
                 self.hb_flags[flag] = self.hb_flags.get(flag, 0) + 1
         if not (int(sig["CAM_LEFT_OK"]) and int(sig["CAM_CENTER_OK"]) and int(sig["CAM_RIGHT_OK"])):

@@ -222,11 +222,6 @@ def test_cli_user_errors_are_one_line(argv, words, capsys, tmp_path):
     assert len(err.splitlines()) == 1 and words in err and err.startswith("vcas hil: error:")
 
 
-@pytest.mark.xfail(strict=True, reason="hil.runner bug exposed by last-moment braking: when a "
-                   "step brings the ego exactly to standstill after duration_s, the loop "
-                   "condition (ego faster than target) ends the run before _outcome_decided is "
-                   "evaluated, so the report says undecided; the runner must evaluate it after "
-                   "world.step (another helper owns hil/runner.py)")
 def test_an_aeb_run_is_followed_until_its_outcome_is_decided(tmp_path):
     # duration_s is shorter than the approach: the run goes on until the ego stopped (or hit)
     scn = apply_overrides(get_scenario("ccrs"), ["ego_speed_kmh=30", "ttc_start_s=3",

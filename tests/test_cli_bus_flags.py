@@ -55,7 +55,9 @@ def test_vcas_hil_run_with_only_a_channel_goes_to_socketcan(tmp_path, capsys):
     rc = main(["hil", "run", "ccrs", "-c", "vcan0", "--out", str(tmp_path / "o"), "--no-plot"])
     err = capsys.readouterr().err.strip().splitlines()
     assert rc != 0 and len(err) == 1
-    assert "interface=socketcan channel=vcan0" in err[0], err
+    # taken as SocketCAN: the bench's check of the link names the bus it was given (this
+    # kernel has no vcan0; in the guest the run itself would go ahead on vcan0)
+    assert err[0].startswith("vcas hil: error: --bus socketcan:vcan0: vcan0 "), err
 
 
 def test_vcas_hil_run_channel_on_virtual_is_one_line(tmp_path, capsys):

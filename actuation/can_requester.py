@@ -90,7 +90,8 @@ ECU_STATES = ("INIT", "STANDBY", "ACTIVE", "TIMEOUT", "OVERRIDE", "FAULT", "UNKN
 SYSTEM_STATES = ("INIT", "OK", "DEGRADED", "FAULT", "SHUTDOWN")
 #: FAULT_CODE names of the DBC's VCAS_HEARTBEAT (checked against the DBC when encoding).
 FAULT_CODES = ("NONE", "PERCEPTION_STALE", "CAMERA_LOST", "ECU_LOST", "ECU_FAULT", "E2E_ERROR",
-               "PWM_FAULT", "CONFIG", "DRIVER_OVERRIDE", "CRASH")
+               "PWM_FAULT", "CONFIG", "DRIVER_OVERRIDE", "CRASH", "ECU_IMPLAUSIBLE",
+               "FOREIGN_SENDER")
 
 _NOTIFIER_TIMEOUT_S = 0.05  # how often the Notifier thread re-checks for stop(); no effect on latency
 _MAX_DRAIN_PER_TICK = 1000  # manual mode: a flood cannot keep tick() from returning
@@ -186,6 +187,8 @@ class EcuFeedback:
     lost: bool = False  # no usable frame for more than ecu_timeout_s
     timestamp_s: float | None = None  # requester clock time of the last usable frame
     e2e_state: str = "NODATA"  # E2E state machine: NODATA, INIT, VALID, INVALID
+    dtc: str = "NONE"  # DTC: the ECU's latest diagnostic trouble code
+    foreign_sender: bool = False  # FOREIGN_SENDER: the ECU sees a second sender on our id
 
     def __post_init__(self) -> None:
         if self.state not in ECU_STATES:
@@ -214,6 +217,8 @@ class HeartbeatState:
     ecu_lost: bool = False  # ECU_LOST
     can_degraded: bool = False  # CAN_DEGRADED
     pwm_active: bool = False  # PWM_ACTIVE
+    ecu_implausible: bool = False  # ECU_IMPLAUSIBLE: the ECU did not follow the request
+    foreign_request: bool = False  # FOREIGN_REQUEST: request frames V-CAS did not send seen
 
     def __post_init__(self) -> None:
         if self.system_state not in SYSTEM_STATES:
@@ -228,7 +233,8 @@ class HeartbeatState:
             raise ValueError(f"perception_rate_hz must be finite and >= 0, got {self.perception_rate_hz!r}")
         if self.fault_code not in FAULT_CODES:
             raise ValueError(f"fault_code must be one of {', '.join(FAULT_CODES)}, got {self.fault_code!r}")
-        for name in ("perception_stale", "ecu_lost", "can_degraded", "pwm_active"):
+        for name in ("perception_stale", "ecu_lost", "can_degraded", "pwm_active",
+                     "ecu_implausible", "foreign_request"):
             object.__setattr__(self, name, bool(getattr(self, name)))
 
 
@@ -300,6 +306,8 @@ def heartbeat_signals(db, hb: HeartbeatState) -> dict:
         "ECU_LOST": int(hb.ecu_lost),
         "CAN_DEGRADED": int(hb.can_degraded),
         "PWM_ACTIVE": int(hb.pwm_active),
+        "ECU_IMPLAUSIBLE": int(hb.ecu_implausible),
+        "FOREIGN_REQUEST": int(hb.foreign_request),
     }
 
 
@@ -480,6 +488,8 @@ class BrakeRequester(can.Listener):
 
         self._status_msg = st
         self._status_id = (st.frame_id, st.is_extended_frame)
+        self._request_id = (req.frame_id, req.is_extended_frame)
+        self._foreign: dict | None = None  # request-id frames this node did not send
         self._rx_lock = threading.Lock()
         self._receiver = E2EReceiver(st, config.e2e_config())
         self._fb = EcuFeedback()
@@ -733,6 +743,8 @@ class BrakeRequester(can.Listener):
             time.sleep(0.01)
 
     def _receive(self, msg: can.Message, now: float) -> None:
+        if not msg.is_error_frame and (msg.arbitration_id, msg.is_extended_id) == self._request_id:
+            self._on_foreign_request(msg, now)
         if msg.is_error_frame or (msg.arbitration_id, msg.is_extended_id) != self._status_id:
             self._counts["other_rx"] += 1
             return
@@ -763,7 +775,38 @@ class BrakeRequester(can.Listener):
                 lost=False,
                 timestamp_s=now,
                 e2e_state=self._receiver.state.name,
+                dtc=str(d.get("DTC", "NONE")),
+                foreign_sender=d.get("FOREIGN_SENDER") in ("SEEN", 1),
             )
+
+    def _on_foreign_request(self, msg: can.Message, now: float) -> None:
+        """A VCAS_BRAKE_REQUEST frame on the bus: a bus does not hand a node its own frames, so
+        another node sent it. Recorded at once: how many, since when, the latest counter/mode."""
+        data = bytes(msg.data)
+        mode = counter = None
+        if len(data) == self._request.message.length:
+            try:
+                d = self._request.message.decode(data, decode_choices=True)
+                mode, counter = str(d["REQUEST_MODE"]), int(d["COUNTER"])
+            except Exception:  # noqa: BLE001 - undecodable: still a foreign frame
+                pass
+        with self._rx_lock:
+            rep = self._foreign
+            if rep is None:
+                rep = self._foreign = {"frames": 0, "first_s": now, "last_s": now,
+                                       "counter": None, "mode": None}
+                log.warning("foreign node on %s: a frame V-CAS did not send (counter %s, mode %s)",
+                            REQUEST, counter, mode)
+            rep["frames"] += 1
+            rep["last_s"] = now
+            rep["counter"], rep["mode"] = counter, mode
+
+    @property
+    def foreign_requests(self) -> dict | None:
+        """Request-id frames another node sent (``frames``, ``first_s``, ``last_s`` on the
+        requester clock, latest ``counter`` and ``mode``), None while there were none."""
+        with self._rx_lock:
+            return dict(self._foreign) if self._foreign is not None else None
 
     def _snapshot(self, e2e_status: str, now: float) -> EcuFeedback:
         """Previous values, new E2E status and loss flag. Caller holds ``self._rx_lock``."""
@@ -771,7 +814,7 @@ class BrakeRequester(can.Listener):
         return EcuFeedback(fb.state, fb.actual_decel_mps2, fb.commanded_decel_mps2,
                            fb.brake_pressure_bar, fb.request_accepted, fb.reject_reason,
                            e2e_status, self._is_lost(now), fb.timestamp_s,
-                           self._receiver.state.name)
+                           self._receiver.state.name, fb.dtc, fb.foreign_sender)
 
     def _is_lost(self, now: float) -> bool:
         ref = self._last_usable_s if self._last_usable_s is not None else self._started_s

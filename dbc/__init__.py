@@ -18,6 +18,7 @@ __all__ = [
     "REQUIRED_SIGNALS",
     "ContractError",
     "load_database",
+    "out_of_range",
     "validate_contract",
 ]
 
@@ -30,17 +31,46 @@ REQUIRED_SIGNALS: dict[str, tuple[str, ...]] = {
     ),
     "BRAKE_ECU_STATUS": (
         "CRC", "COUNTER", "ECU_STATE", "ACTUAL_DECEL", "BRAKE_PRESSURE", "REQUEST_ACCEPTED",
-        "REJECT_REASON", "COMMANDED_DECEL",
+        "REJECT_REASON", "COMMANDED_DECEL", "DTC", "FOREIGN_SENDER",
     ),
     "VCAS_HEARTBEAT": (
         "CRC", "COUNTER", "SYSTEM_STATE", "CAM_LEFT_OK", "CAM_CENTER_OK", "CAM_RIGHT_OK",
         "PERCEPTION_RATE", "FAULT_CODE", "PERCEPTION_STALE", "ECU_LOST", "CAN_DEGRADED",
-        "PWM_ACTIVE",
+        "PWM_ACTIVE", "ECU_IMPLAUSIBLE", "FOREIGN_REQUEST",
     ),
     "VEHICLE_DYNAMICS": (
         "CRC", "COUNTER", "EGO_SPEED", "EGO_ACCEL", "BRAKE_PEDAL", "ACCEL_PEDAL",
     ),
 }
+
+
+def _is_enumeration(sig) -> bool:
+    """A signal whose values are names (a value table on a unit-less, unscaled integer)."""
+    return bool(sig.choices) and not sig.unit and sig.scale == 1 and sig.offset == 0
+
+
+def out_of_range(message, data: bytes) -> list[str]:
+    """Names of the signals of ``data`` outside their DBC range ``[minimum|maximum]``, or of
+    enumerations (a value table on a unit-less integer) holding a value the table does not
+    define. ``[]``: every signal is within the contract. Raw values are compared, so a physical
+    maximum that the raw field can exceed (CONFIDENCE raw 255 = 127.5 % against 100 %) is caught
+    exactly, without float rounding.
+    """
+    raw = message.decode(bytes(data), decode_choices=False, scaling=False)
+    bad = []
+    for sig in message.signals:
+        value = raw[sig.name]
+        if _is_enumeration(sig):
+            if int(value) not in {int(k) for k in sig.choices}:
+                bad.append(sig.name)
+            continue
+        phys = value * sig.scale + sig.offset
+        tol = abs(sig.scale) / 4  # less than one raw step: float rounding only
+        if sig.minimum is not None and phys < sig.minimum - tol:
+            bad.append(sig.name)
+        elif sig.maximum is not None and phys > sig.maximum + tol:
+            bad.append(sig.name)
+    return bad
 
 
 class ContractError(ValueError):

@@ -13,14 +13,25 @@ One step, in firmware order:
    In INIT every frame is ignored.
 2. Message checks per frame. Only standard-id frames with the DBC id of VCAS_BRAKE_REQUEST or
    VEHICLE_DYNAMICS are looked at. A request must have DLC 8 and no RTR (else DLC), pass the E2E
-   Profile 2 CRC (else CRC), pass the second-sender detector (else FAULT, latched), be usable by
-   the E2E state machine (else COUNTER) and hold a known REQUEST_MODE with TARGET_DECEL within
-   0..target_decel_max_mps2 (else RANGE: an out-of-range value is never clamped into braking).
+   Profile 2 CRC (else CRC), come from the one sender on the request id (else the foreign-sender
+   action, below), be usable by the E2E state machine (else REQUALIFYING for the first frames of a
+   sequence, COUNTER otherwise) and hold every signal within its DBC range, enumerations at a
+   defined value, and TARGET_DECEL within 0..target_decel_max_mps2 (else RANGE: an out-of-range
+   value is never clamped into braking).
+
+   Foreign sender (:mod:`firmware_sim.sequences`): a second counter sequence interleaved with
+   ours (DTC FOREIGN_SEQUENCE) or more frames than one sender can send (DTC FOREIGN_FLOOD) is
+   reported at once (FOREIGN_SENDER = 1, DTC, :attr:`BrakeEcu.foreign`). Then, per
+   ``EcuLimits.foreign_sender_action``: ``latch`` (default): FAULT, latched until reset(), braking
+   ramps down; ``keep``: only the sequence qualified before the intruder appeared is honoured,
+   every other frame is rejected FOREIGN_SENDER, nothing latches. Frame loss never looks like
+   either (see the README, "Safety: foreign sender").
 3. Decision (per valid request and once per step), first match wins:
    FAULT (latched) > request stale (TIMEOUT) > OVERRIDE exit rule > NONE/WARN (STANDBY) >
    not armed (NOT_ARMED) > driver override (OVERRIDE) > standstill (hold or STANDSTILL) > ACTIVE.
 4. Command shaping: COMMANDED_DECEL moves towards its target at most ``decel_rise_rate_max_mps3``
-   up, and down at the request's own ``decel_fall_rate_max_mps3``, the ECU's
+   up, over the time elapsed since that target was commanded (a late step after a gap never
+   spans the gap), and down at the request's own ``decel_fall_rate_max_mps3``, the ECU's
    ``fallback_ramp_down_mps3`` (timeout, fault, disarm) or at once (driver override).
 5. Hydraulics: dead time + first-order lag (:class:`HydraulicModel`).
 6. BRAKE_ECU_STATUS when due (every GenMsgCycleTime of ``now_s``), E2E protected.
@@ -32,7 +43,7 @@ State machine (ECU_STATE)::
     TIMEOUT --valid request--> STANDBY/ACTIVE
     any --driver demands more / kick-down (with a braking request)--> OVERRIDE
     OVERRIDE --pedals released AND request NONE--> STANDBY
-    any --second sender on the request id--> FAULT (latched until reset())
+    any --foreign sender on the request id (action latch)--> FAULT (latched until reset())
 
 Standstill decision: a request that was ACTIVE while the vehicle moved keeps braking when
 EGO_SPEED falls to or below ``arm_speed_min_kmh`` (it brings the car to rest and holds it) for at
@@ -49,10 +60,11 @@ import operator
 from collections import deque
 from typing import NamedTuple, Sequence
 
-from dbc import ContractError, load_database
-from dbc.e2e import E2EConfig, E2EReceiver, E2EState, E2EStatus, protect
+from dbc import ContractError, load_database, out_of_range
+from dbc.e2e import E2EConfig, E2EReceiver, E2EState, E2EStatus, check_crc, counter_of, protect
 
-from .limits import EcuLimits, HydraulicParams
+from .limits import FOREIGN_ACTIONS, EcuLimits, HydraulicParams
+from .sequences import SequenceTracker
 
 __all__ = [
     "BrakeEcu",
@@ -73,10 +85,16 @@ _BRAKING_MODES = ("PREFILL", "PARTIAL", "FULL")
 _DECEL_MODES = ("PARTIAL", "FULL")
 _STATES = ("INIT", "STANDBY", "ACTIVE", "TIMEOUT", "OVERRIDE", "FAULT")
 _REJECTS = ("NONE", "CRC", "COUNTER", "TIMEOUT", "RANGE", "NOT_ARMED", "DRIVER_OVERRIDE",
-            "SECOND_SENDER", "DLC", "STANDSTILL", "FAULT_LATCHED")
+            "SECOND_SENDER", "DLC", "STANDSTILL", "FAULT_LATCHED", "FOREIGN_SENDER",
+            "REQUALIFYING")
 #: Counter keys besides the reject reasons: frames honoured, frames of other ids (or any frame
-#: in INIT), frames dropped by the receive FIFO, objects that are not frames at all.
-_EXTRA_COUNTERS = ("ACCEPTED", "IGNORED", "RX_OVERFLOW", "MALFORMED")
+#: in INIT), frames dropped by the receive FIFO, objects that are not frames at all, and
+#: VEHICLE_DYNAMICS frames with a signal outside its DBC range.
+_EXTRA_COUNTERS = ("ACCEPTED", "IGNORED", "RX_OVERFLOW", "MALFORMED", "DYNAMICS_RANGE")
+#: BRAKE_ECU_STATUS.DTC: the diagnostic trouble codes, one per reason the ECU can latch FAULT.
+#: FOREIGN_SEQUENCE: a second counter sequence interleaved with ours on the request id;
+#: FOREIGN_FLOOD: more request frames than one sender can send.
+_DTCS = ("NONE", "FOREIGN_SEQUENCE", "FOREIGN_FLOOD")
 
 # How COMMANDED_DECEL is allowed to fall towards a lower target.
 _RELEASE_NORMAL = "normal"  # the request asked for less: decel_fall_rate_max_mps3
@@ -225,6 +243,7 @@ class BrakeEcu:
         self._check_choices(self._req_msg, "REQUEST_MODE", _MODES)
         self._check_choices(self._status_msg, "ECU_STATE", _STATES)
         self._check_choices(self._status_msg, "REJECT_REASON", _REJECTS)
+        self._check_choices(self._status_msg, "DTC", _DTCS)
         self._mode_by_value = {int(v): str(n) for v, n in
                                self._req_msg.get_signal_by_name("REQUEST_MODE").choices.items()}
         self._req_id = self._req_msg.frame_id
@@ -233,8 +252,6 @@ class BrakeEcu:
         self._target_max = min(self.limits.target_decel_max_mps2,
                                self._target_sig.maximum if self._target_sig.maximum is not None
                                else math.inf)
-        self._dyn_ranges = {name: self._dyn_msg.get_signal_by_name(name)
-                            for name in ("EGO_SPEED", "BRAKE_PEDAL", "ACCEL_PEDAL", "EGO_ACCEL")}
         self._status_sigs = {s.name: s for s in self._status_msg.signals}
         if not self._status_msg.cycle_time:
             raise ContractError("BRAKE_ECU_STATUS has no GenMsgCycleTime")
@@ -247,6 +264,8 @@ class BrakeEcu:
         self._req_timeout_us = _us(L.request_timeout_s)
         self._dyn_timeout_us = _us(L.dynamics_timeout_s)
         self._hold_max_us = _us(L.standstill_hold_max_s)
+        self._foreign_alive_us = _us(L.foreign_alive_s)
+        self._req_cycle_s = (self._req_msg.cycle_time or 10) / 1000.0
         self.reset()
 
     @staticmethod
@@ -260,6 +279,7 @@ class BrakeEcu:
     # -- power cycle ---------------------------------------------------------------------------
     def reset(self) -> None:
         """Power cycle: back to INIT, every latch (FAULT included) and every history cleared."""
+        L = self.limits
         self._req_rx = E2EReceiver(self._req_msg, self._req_e2e)
         self._dyn_rx = E2EReceiver(self._dyn_msg, self._dyn_e2e)
         self._hyd = HydraulicModel(self.hydraulics_params)
@@ -279,7 +299,15 @@ class BrakeEcu:
         self._release = _RELEASE_NORMAL
         self._prefill = False
         self._commanded_mps2 = 0.0
-        self._seq_errors: deque[bool] = deque(maxlen=self.limits.second_sender_window_frames)
+        self._now_us = 0
+        self._rise_from_us = 0  # when the command target last rose (the rise limiter's origin)
+        self._sequences = SequenceTracker(
+            self._req_cycle_s, self._req_e2e.max_delta_counter, L.foreign_sequence_live_s,
+            L.foreign_confirm_frames, L.foreign_alive_s, self._req_e2e.cycle_tolerance)
+        self._qualified_seq: int | None = None  # the sequence of the last usable request
+        self._foreign: dict | None = None  # the foreign-sender report (see .foreign)
+        self._foreign_active_us: int | None = None  # last time foreign evidence was seen
+        self._dtc = "NONE"
         self._rate_ts: deque[float] = deque()
         self._counters = {name: 0 for name in _REJECTS[1:] + _EXTRA_COUNTERS}
 
@@ -313,6 +341,27 @@ class BrakeEcu:
         return self._frame_reject or self._decision_reason
 
     @property
+    def dtc(self) -> str:
+        """BRAKE_ECU_STATUS.DTC: the latest diagnostic trouble code since power-up (NONE)."""
+        return self._dtc
+
+    @property
+    def foreign_sender(self) -> bool:
+        """FOREIGN_SENDER: foreign frames on the request id now (or FAULT latched for them)."""
+        if self._state == "FAULT" and self._dtc != "NONE":
+            return True
+        active = self._foreign_active_us
+        return active is not None and self._last_us - active <= self._foreign_alive_us
+
+    @property
+    def foreign(self) -> dict | None:
+        """The foreign-sender report, None while there was none since power-up: ``dtc``,
+        ``first_seen_s`` / ``last_seen_s`` (step time), ``frames`` (foreign request frames seen),
+        ``sequence`` (the foreign counter sequence, numbered in order of appearance),
+        ``counter`` and ``mode`` (its latest frame), ``action`` (latch or keep)."""
+        return dict(self._foreign) if self._foreign is not None else None
+
+    @property
     def counters(self) -> dict:
         """Request frames rejected per REJECT_REASON name, plus ACCEPTED, IGNORED, RX_OVERFLOW
         and MALFORMED. SECOND_SENDER and TIMEOUT count events; the others count frames."""
@@ -342,6 +391,7 @@ class BrakeEcu:
         if self._t0_us is None:
             self._t0_us = self._last_us = self._next_status_us = now_us
         now_us = max(now_us, self._last_us)
+        self._now_us = now_us
         t_s = now_us / 1_000_000
         frames = list(rx) if rx is not None else []
         depth = self.limits.rx_fifo_depth_frames
@@ -390,31 +440,51 @@ class BrakeEcu:
     def _on_request(self, data: bytes, remote: bool, ts: float, t_s: float, now_us: int) -> None:
         if self._state == "FAULT":
             self._counters["FAULT_LATCHED"] += 1
+            if (self._foreign is not None and not remote and len(data) == self._req_msg.length
+                    and check_crc(self._req_msg, data)):
+                seq = self._sequences.feed(counter_of(data), ts, self._mode_name(data))
+                if seq.ident != self._qualified_seq:  # keep counting whose frames come
+                    self._report_foreign(self._dtc, seq, now_us)
             return
         if remote or len(data) != self._req_msg.length:
             self._reject_frame("DLC")
             return
-        status = self._req_rx.receive(data, t_s)
-        if status is E2EStatus.ERROR:
+        if not check_crc(self._req_msg, data):
+            self._req_rx.receive(data, t_s)  # the E2E receiver counts it as ERROR
             self._reject_frame("CRC")
             return
-        if self._second_sender(status, ts):
-            self._latch_fault()
-            return
-        if not self._req_rx.usable:
-            self._reject_frame("COUNTER")
-            return
         values = self._req_msg.decode(data, decode_choices=False, scaling=True)
-        mode = self._mode_by_value.get(int(values["REQUEST_MODE"]))
+        mode = self._mode_name(data, values)
+        seq = self._sequences.feed(counter_of(data), ts, mode)
+        evidence = self._foreign_evidence(ts)
+        if evidence is not None:
+            self._report_foreign(evidence, seq, now_us)
+            if self.limits.foreign_sender_action == "latch":
+                self._latch_fault(evidence)
+                return
+        if self._foreign_now(now_us) and seq.ident != self._qualified_seq:
+            self._reject_frame("FOREIGN_SENDER")  # keep: only the qualified sequence counts
+            return
+        status = self._req_rx.receive(data, t_s)
+        if not self._req_rx.usable:
+            self._reject_frame("REQUALIFYING" if status in (E2EStatus.INITIAL, E2EStatus.SYNC)
+                               else "COUNTER")
+            return
+        self._qualified_seq = seq.ident
         target = float(values["TARGET_DECEL"])
-        lo = self._target_sig.minimum if self._target_sig.minimum is not None else 0.0
-        if (mode not in _MODES or not math.isfinite(target)
-                or target < lo - _EPS or target > self._target_max + _EPS):
+        if (mode not in _MODES or out_of_range(self._req_msg, data)
+                or target > self._target_max + _EPS):
             self._reject_frame("RANGE")
             return
         self._req = _Request(mode, target, now_us)
         self._frame_reject = None
         self._evaluate(now_us, new_request=True)
+
+    def _mode_name(self, data: bytes, values: dict | None = None) -> str:
+        if values is None:
+            values = self._req_msg.decode(data, decode_choices=False, scaling=True)
+        raw = int(values["REQUEST_MODE"])
+        return self._mode_by_value.get(raw, f"RAW_{raw}")
 
     def _reject_frame(self, reason: str) -> None:
         self._counters[reason] += 1
@@ -429,14 +499,11 @@ class BrakeEcu:
             return
         if not self._dyn_rx.usable:
             return
+        if out_of_range(self._dyn_msg, data):
+            self._counters["DYNAMICS_RANGE"] += 1
+            self._dyn = None  # implausible speed or pedal: not armed, no override guess
+            return
         values = self._dyn_msg.decode(data, decode_choices=False, scaling=True)
-        for name, sig in self._dyn_ranges.items():
-            v = float(values[name])
-            lo = sig.minimum if sig.minimum is not None else -math.inf
-            hi = sig.maximum if sig.maximum is not None else math.inf
-            if not (lo - _EPS <= v <= hi + _EPS):
-                self._dyn = None  # implausible speed or pedal: not armed, no override guess
-                return
         self._dyn = _Dynamics(float(values["EGO_SPEED"]), float(values["BRAKE_PEDAL"]),
                               float(values["ACCEL_PEDAL"]), now_us)
 
@@ -446,22 +513,54 @@ class BrakeEcu:
             return None
         return dyn
 
-    def _second_sender(self, status: E2EStatus, ts: float) -> bool:
-        """Two transmitters on the request id: interleaved counters or too many frames."""
+    def _foreign_evidence(self, ts: float) -> str | None:
+        """The DTC a foreign sender on the request id earns with this frame, or None.
+
+        FOREIGN_SEQUENCE: two confirmed counter sequences sending side by side; FOREIGN_FLOOD:
+        more CRC-valid frames within request_rate_window_s than one sender sends. Loss can
+        cause neither: it removes frames, and the counter of the one sequence then advances
+        by no more than the time that passed allows.
+        """
         L = self.limits
-        self._seq_errors.append(status in (E2EStatus.REPEATED, E2EStatus.WRONGSEQUENCE))
-        if sum(self._seq_errors) >= L.second_sender_seq_errors_min:
-            return True
         rate = self._rate_ts
         if rate and ts < rate[-1]:
             rate.clear()  # the timestamp clock jumped back: start a new window, never guess
         rate.append(ts)
         while rate and ts - rate[0] >= L.request_rate_window_s:
             rate.popleft()
-        return len(rate) > L.request_rate_max_frames
+        if self._sequences.interleaved(ts) is not None:
+            return "FOREIGN_SEQUENCE"
+        if len(rate) > L.request_rate_max_frames:
+            return "FOREIGN_FLOOD"
+        return None
 
-    def _latch_fault(self) -> None:
+    def _foreign_now(self, now_us: int) -> bool:
+        active = self._foreign_active_us
+        return active is not None and now_us - active <= self._foreign_alive_us
+
+    def _report_foreign(self, dtc: str, seq, now_us: int) -> None:
+        """Record foreign evidence at once: which sequence, how many frames, since when."""
+        t_s = now_us / 1_000_000
+        self._dtc = dtc
+        self._foreign_active_us = now_us
+        foreign = seq.ident != self._qualified_seq or dtc == "FOREIGN_FLOOD"
+        rep = self._foreign
+        if rep is None:
+            rep = self._foreign = {"dtc": dtc, "first_seen_s": t_s, "last_seen_s": t_s,
+                                   "frames": 0, "sequence": None, "counter": None,
+                                   "mode": None, "action": self.limits.foreign_sender_action}
+            if foreign:
+                rep["frames"] = seq.frames  # the foreign frames seen before it was confirmed
+        elif foreign:
+            rep["frames"] += 1
+        rep["dtc"] = dtc
+        rep["last_seen_s"] = t_s
+        if foreign:
+            rep["sequence"], rep["counter"], rep["mode"] = seq.ident, seq.last_counter, seq.last_mode
+
+    def _latch_fault(self, dtc: str) -> None:
         self._state = "FAULT"
+        self._dtc = dtc
         self._counters["SECOND_SENDER"] += 1
         self._hold_start_us = None
         self._interrupted_active_us = None
@@ -475,6 +574,8 @@ class BrakeEcu:
             self._counters["ACCEPTED" if accepted else reason] += 1
 
     def _command(self, target_mps2: float, release: str, prefill: bool = False) -> None:
+        if target_mps2 > self._cmd_target_mps2:
+            self._rise_from_us = self._now_us  # the rise limiter counts from here
         self._cmd_target_mps2 = target_mps2
         self._release = release
         self._prefill = prefill
@@ -576,12 +677,16 @@ class BrakeEcu:
     def _actuate(self, now_us: int) -> None:
         L = self.limits
         dt_s = (now_us - self._last_us) / 1_000_000
+        # A target that rose during this step was received at most one task period ago: the
+        # rise over a late step after a gap is bounded by that, never by the whole gap.
+        rise_dt_s = min(dt_s, (now_us - self._rise_from_us + self._status_period_us) / 1_000_000)
         fall = {_RELEASE_NORMAL: L.decel_fall_rate_max_mps3,
                 _RELEASE_FALLBACK: L.fallback_ramp_down_mps3,
                 _RELEASE_IMMEDIATE: math.inf}[self._release]
         target = min(self._cmd_target_mps2, self.hydraulics_params.max_decel_mps2)
-        self._commanded_mps2 = rate_limit(self._commanded_mps2, target, dt_s,
-                                          L.decel_rise_rate_max_mps3, fall)
+        self._commanded_mps2 = rate_limit(
+            self._commanded_mps2, target, rise_dt_s if target > self._commanded_mps2 else dt_s,
+            L.decel_rise_rate_max_mps3, fall)
         prefill = self.hydraulics_params.prefill_pressure_bar if self._prefill else 0.0
         self._hyd.update(now_us / 1_000_000, self._commanded_mps2, prefill)
 
@@ -605,6 +710,8 @@ class BrakeEcu:
             "REQUEST_ACCEPTED": 1 if self.request_accepted else 0,
             "REJECT_REASON": self.reject_reason,
             "COMMANDED_DECEL": self._commanded_mps2,
+            "DTC": self._dtc,
+            "FOREIGN_SENDER": 1 if self.foreign_sender else 0,
         }
         for name, value in values.items():
             sig = self._status_sigs[name]

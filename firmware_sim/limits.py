@@ -13,12 +13,17 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass, fields
 
-__all__ = ["EcuLimits", "HydraulicParams"]
+__all__ = ["FOREIGN_ACTIONS", "EcuLimits", "HydraulicParams"]
+
+#: What the ECU does once a foreign sender is on the request id (README "Safety: foreign sender").
+FOREIGN_ACTIONS = ("latch", "keep")
 
 
 def _check_fields(obj) -> None:
     for f in fields(obj):
         value = getattr(obj, f.name)
+        if f.type in ("str", str):
+            continue
         if isinstance(value, bool) or not isinstance(value, (int, float)):
             raise TypeError(f"{type(obj).__name__}.{f.name} must be a number, got {value!r}")
         if not math.isfinite(value) or value < 0:
@@ -73,15 +78,21 @@ class EcuLimits:
     # BRAKE_PEDAL and ACCEL_PEDAL: both at or below this = driver input ended (OVERRIDE exit).
     pedal_released_max_pct: float = 2.0
 
-    # -- second transmitter on the request id -------------------------------------------------
-    # COUNTER of VCAS_BRAKE_REQUEST: look at the statuses of the last this-many CRC-valid frames ...
-    second_sender_window_frames: int = 8
-    # ... and latch FAULT when at least this many were REPEATED or WRONGSEQUENCE (two interleaved
-    # counter sequences give one such status every other frame; a single sender almost never).
-    second_sender_seq_errors_min: int = 4
+    # -- foreign sender on the request id (firmware_sim.sequences) ---------------------------
+    # COUNTER of VCAS_BRAKE_REQUEST: a counter sequence needs this many frames before it counts
+    # as a sender (a single frame that fits no sequence is a jump, not yet a node) ...
+    foreign_confirm_frames: int = 2
+    # ... and is still sending while its last frame is at most this old (3 cycles + jitter);
+    # two such sequences that interleave = a foreign sender (DTC FOREIGN_SEQUENCE).
+    foreign_alive_s: float = 0.035
+    # A sequence without a frame for longer than this is forgotten.
+    foreign_sequence_live_s: float = 0.1
+    # latch: FAULT, latched until power cycle (AEB on CAN lost, never spoofed); keep: keep
+    # honouring the sequence qualified before the intruder, reject the others (README).
+    foreign_sender_action: str = "latch"
     # VCAS_BRAKE_REQUEST rate: window over the frames' bus timestamps ...
     request_rate_window_s: float = 0.1
-    # ... more CRC-valid request frames than this inside it -> FAULT (one sender: 10 cyclic + 1 at
+    # ... more CRC-valid request frames than this inside it -> DTC FOREIGN_FLOOD (one sender: 10 cyclic + 1 at
     # the window edge + one extra per REQUEST_MODE change; two senders: 20).
     request_rate_max_frames: int = 15
 
@@ -95,17 +106,18 @@ class EcuLimits:
         for name in ("request_timeout_s", "dynamics_timeout_s", "target_decel_max_mps2",
                      "decel_rise_rate_max_mps3", "decel_fall_rate_max_mps3",
                      "fallback_ramp_down_mps3", "brake_pedal_decel_per_pct_mps2",
-                     "request_rate_window_s"):
+                     "request_rate_window_s", "foreign_alive_s", "foreign_sequence_live_s"):
             if not getattr(self, name) > 0:
                 raise ValueError(f"EcuLimits.{name} must be > 0")
-        for name in ("second_sender_window_frames", "second_sender_seq_errors_min",
-                     "request_rate_max_frames", "rx_fifo_depth_frames"):
+        for name in ("foreign_confirm_frames", "request_rate_max_frames", "rx_fifo_depth_frames"):
             value = getattr(self, name)
             if not isinstance(value, int) or value < 1:
                 raise ValueError(f"EcuLimits.{name} must be an integer >= 1, got {value!r}")
-        if self.second_sender_seq_errors_min > self.second_sender_window_frames:
-            raise ValueError("EcuLimits.second_sender_seq_errors_min must be <= "
-                             "second_sender_window_frames")
+        if self.foreign_sender_action not in FOREIGN_ACTIONS:
+            raise ValueError(f"EcuLimits.foreign_sender_action must be one of "
+                             f"{', '.join(FOREIGN_ACTIONS)}, got {self.foreign_sender_action!r}")
+        if self.foreign_alive_s > self.foreign_sequence_live_s:
+            raise ValueError("EcuLimits.foreign_alive_s must not exceed foreign_sequence_live_s")
         for name in ("brake_pedal_override_min_pct", "accel_pedal_kickdown_pct",
                      "pedal_released_max_pct"):
             if getattr(self, name) > 100:

@@ -443,8 +443,8 @@ class BrakeEcu:
             if (self._foreign is not None and not remote and len(data) == self._req_msg.length
                     and check_crc(self._req_msg, data)):
                 seq = self._sequences.feed(counter_of(data), ts, self._mode_name(data))
-                if seq.ident != self._qualified_seq:  # keep counting whose frames come
-                    self._report_foreign(self._dtc, seq, now_us)
+                if seq.ident == self._foreign["sequence"]:  # keep counting the intruder's frames
+                    self._report_foreign(self._dtc, seq, seq, now_us)
             return
         if remote or len(data) != self._req_msg.length:
             self._reject_frame("DLC")
@@ -456,11 +456,11 @@ class BrakeEcu:
         values = self._req_msg.decode(data, decode_choices=False, scaling=True)
         mode = self._mode_name(data, values)
         seq = self._sequences.feed(counter_of(data), ts, mode)
-        evidence = self._foreign_evidence(ts)
+        evidence = self._foreign_evidence(ts, seq)
         if evidence is not None:
-            self._report_foreign(evidence, seq, now_us)
+            self._report_foreign(evidence[0], evidence[1], seq, now_us)
             if self.limits.foreign_sender_action == "latch":
-                self._latch_fault(evidence)
+                self._latch_fault(evidence[0])
                 return
         if self._foreign_now(now_us) and seq.ident != self._qualified_seq:
             self._reject_frame("FOREIGN_SENDER")  # keep: only the qualified sequence counts
@@ -513,8 +513,9 @@ class BrakeEcu:
             return None
         return dyn
 
-    def _foreign_evidence(self, ts: float) -> str | None:
-        """The DTC a foreign sender on the request id earns with this frame, or None.
+    def _foreign_evidence(self, ts: float, seq):
+        """(DTC, the foreign sequence) a foreign sender on the request id earns with this frame
+        (whose sequence is ``seq``), or None.
 
         FOREIGN_SEQUENCE: two confirmed counter sequences sending side by side; FOREIGN_FLOOD:
         more CRC-valid frames within request_rate_window_s than one sender sends. Loss can
@@ -528,35 +529,41 @@ class BrakeEcu:
         rate.append(ts)
         while rate and ts - rate[0] >= L.request_rate_window_s:
             rate.popleft()
-        if self._sequences.interleaved(ts) is not None:
-            return "FOREIGN_SEQUENCE"
+        pair = self._sequences.interleaved(ts)
+        if pair is not None:
+            older, newer = pair
+            # the intruder is the one that is not the qualified sequence (else the newer one)
+            return "FOREIGN_SEQUENCE", older if newer.ident == self._qualified_seq else newer
         if len(rate) > L.request_rate_max_frames:
-            return "FOREIGN_FLOOD"
+            return "FOREIGN_FLOOD", seq  # one stream too fast: it cannot be told apart
         return None
 
     def _foreign_now(self, now_us: int) -> bool:
         active = self._foreign_active_us
         return active is not None and now_us - active <= self._foreign_alive_us
 
-    def _report_foreign(self, dtc: str, seq, now_us: int) -> None:
-        """Record foreign evidence at once: which sequence, how many frames, since when."""
+    def _report_foreign(self, dtc: str, intruder, seq, now_us: int) -> None:
+        """Record foreign evidence at once: which sequence, how many frames, since when.
+
+        ``intruder``: the sequence judged foreign; ``seq``: the sequence of this frame."""
         t_s = now_us / 1_000_000
         self._dtc = dtc
         self._foreign_active_us = now_us
-        foreign = seq.ident != self._qualified_seq or dtc == "FOREIGN_FLOOD"
         rep = self._foreign
-        if rep is None:
-            rep = self._foreign = {"dtc": dtc, "first_seen_s": t_s, "last_seen_s": t_s,
-                                   "frames": 0, "sequence": None, "counter": None,
-                                   "mode": None, "action": self.limits.foreign_sender_action}
-            if foreign:
-                rep["frames"] = seq.frames  # the foreign frames seen before it was confirmed
-        elif foreign:
+        if rep is None or rep["sequence"] != intruder.ident:
+            frames = intruder.frames  # the foreign frames seen before it was confirmed
+            if rep is not None:
+                frames += rep["frames"]
+            rep = self._foreign = {
+                "dtc": dtc, "first_seen_s": t_s if rep is None else rep["first_seen_s"],
+                "last_seen_s": t_s, "frames": frames, "sequence": intruder.ident,
+                "counter": intruder.last_counter, "mode": intruder.last_mode,
+                "action": self.limits.foreign_sender_action}
+        elif seq.ident == intruder.ident:
             rep["frames"] += 1
+            rep["counter"], rep["mode"] = seq.last_counter, seq.last_mode
         rep["dtc"] = dtc
         rep["last_seen_s"] = t_s
-        if foreign:
-            rep["sequence"], rep["counter"], rep["mode"] = seq.ident, seq.last_counter, seq.last_mode
 
     def _latch_fault(self, dtc: str) -> None:
         self._state = "FAULT"

@@ -58,9 +58,89 @@ def feed(rx, msg, counters, t0=0.0, dt=0.01):
 
 def test_sequence_statuses(req):
     rx = E2EReceiver(req, E2EConfig(max_delta_counter=2))
-    got = feed(rx, req, [0, 1, 2, 2, 4, 8, 9])
+    got = feed(rx, req, [0, 1, 2, 2, 4, 8, 9, 10])
+    # 8 after 4 within one cycle: WRONGSEQUENCE, the reference follows it (SyncCounterInit 1),
+    # so 9 is SYNC (confirms the new sequence, data not used) and 10 is OK again
     assert got == [E2EStatus.INITIAL, E2EStatus.OK, E2EStatus.OK, E2EStatus.REPEATED,
-                   E2EStatus.OKSOMELOST, E2EStatus.WRONGSEQUENCE, E2EStatus.OK]
+                   E2EStatus.OKSOMELOST, E2EStatus.WRONGSEQUENCE, E2EStatus.SYNC, E2EStatus.OK]
+    assert rx.usable
+
+
+def test_sync_phase_length_is_sync_counter_init(req):
+    for init in (0, 1, 3):
+        rx = E2EReceiver(req, E2EConfig(sync_counter_init=init))
+        got = feed(rx, req, [0, 1, 9, 10, 11, 12, 13])
+        if init == 0:  # no re-synchronisation: the reference stays at 1, 10.. keep jumping
+            assert got[2:] == [E2EStatus.WRONGSEQUENCE] * 5
+        else:
+            assert got[2] is E2EStatus.WRONGSEQUENCE
+            assert got[3:3 + init] == [E2EStatus.SYNC] * init
+            assert got[3 + init:] == [E2EStatus.OK] * (4 - init)
+
+
+def test_max_delta_counter_grows_per_cycle_without_new_data(req):
+    rx = E2EReceiver(req, E2EConfig(max_delta_counter=2, timeout_s=0.2))
+    feed(rx, req, [0, 1])  # t = 0.00, 0.01
+    assert rx.max_delta_counter(0.01) == 2
+    assert rx.max_delta_counter(0.02) == 2  # the next frame is due: nothing missed yet
+    assert rx.max_delta_counter(0.05) == 5  # 3 cycles passed without new data
+    assert rx.receive(frame(req, 6), 0.05) is E2EStatus.OKSOMELOST  # 4 frames lost
+    assert rx.max_delta_counter(0.05) == 2  # back to MaxDeltaCounterInit after new data
+    assert rx.receive(frame(req, 10), 0.06) is E2EStatus.WRONGSEQUENCE  # ahead of the time
+
+
+def test_max_delta_counter_is_capped_at_15(req):
+    rx = E2EReceiver(req, E2EConfig(max_delta_counter=2, timeout_s=10.0))
+    feed(rx, req, [0, 1])
+    assert rx.max_delta_counter(5.0) == 15
+    # delta 15 is within MaxDeltaCounter, but 499 cycles without new data exceed
+    # MaxNoNewOrRepeatedData (14): the sequence is re-confirmed (SYNC) before it is used
+    assert rx.receive(frame(req, 0), 5.0) is E2EStatus.SYNC
+    assert rx.receive(frame(req, 1), 5.01) is E2EStatus.OK
+
+
+def test_repeated_is_no_error_and_does_not_hold_off_nodata(req):
+    rx = E2EReceiver(req, E2EConfig(timeout_s=0.05))
+    feed(rx, req, [0, 1, 2])  # last new data at 0.02
+    for k in range(1, 8):  # a frozen counter: REPEATED every cycle
+        t = 0.02 + k * 0.01
+        status = rx.receive(frame(req, 2), t)
+        if t - 0.02 <= 0.05 + 1e-9:
+            assert status is E2EStatus.REPEATED and rx.state is E2EState.VALID
+            assert not rx.usable
+    assert rx.state is E2EState.INIT  # NODATA fired at 0.08 though frames kept coming
+    assert rx.counts["NODATA"] == 1 and rx.counts["ERROR"] == 0
+
+
+def test_many_cycles_without_new_data_restart_the_sync_phase(req):
+    cfg = E2EConfig(max_no_new_or_repeated_data=2, timeout_s=1.0, sync_counter_init=1)
+    rx = E2EReceiver(req, cfg)
+    feed(rx, req, [0, 1])
+    for k in range(3):
+        assert rx.receive(frame(req, 1), 0.02 + k * 0.01) is E2EStatus.REPEATED
+    assert rx.receive(frame(req, 2), 0.05) is E2EStatus.SYNC  # 3 > MaxNoNewOrRepeatedData
+    assert rx.receive(frame(req, 3), 0.06) is E2EStatus.OK
+
+
+def test_first_frame_after_silence_is_never_used(req):
+    rx = E2EReceiver(req, E2EConfig(timeout_s=0.05))
+    feed(rx, req, [0, 1, 2])
+    assert rx.usable
+    # no poll() in between: the frame itself reveals the silence
+    assert rx.receive(frame(req, 3), 0.5) is E2EStatus.INITIAL
+    assert rx.counts["NODATA"] == 1 and not rx.usable
+    assert rx.receive(frame(req, 4), 0.51) is E2EStatus.OK and rx.usable
+
+
+@pytest.mark.parametrize("r42, init_ok, sync_ok", [(True, False, True), (False, True, False)])
+def test_profile_behavior_mapping(req, r42, init_ok, sync_ok):
+    rx = E2EReceiver(req, E2EConfig(profile_behavior_r42=r42, min_ok_init=1))
+    rx.receive(frame(req, 0), 0.0)
+    assert (rx.state is E2EState.VALID) is init_ok  # INITIAL counts as OK only in legacy
+    rx = E2EReceiver(req, E2EConfig(profile_behavior_r42=r42, min_ok_init=3, window_size=4))
+    feed(rx, req, [0, 1, 9, 10])  # OK, WRONGSEQUENCE, SYNC
+    oks = 1 + (1 if not r42 else 0) + (1 if sync_ok else 0)
+    assert (rx.state is E2EState.VALID) is (oks >= 3)
 
 
 def test_counter_wraps(req):
@@ -87,32 +167,80 @@ def test_state_machine_valid_after_min_ok_then_invalid_on_burst(req):
     cfg = E2EConfig(max_errors_valid=2, window_size=8, min_ok_init=2, min_ok_invalid=3)
     rx = E2EReceiver(req, cfg)
     rx.receive(frame(req, 0), 0.0)
-    assert rx.state is E2EState.INIT and not rx.usable
+    assert rx.state is E2EState.INIT and not rx.usable  # NODATA -> INIT, INITIAL not used
     rx.receive(frame(req, 1), 0.01)
-    assert rx.state is E2EState.VALID and rx.usable
-    # single repeats are tolerated ...
-    rx.receive(frame(req, 1), 0.02)
-    assert rx.state is E2EState.VALID and not rx.usable  # but the repeated frame itself is not used
-    rx.receive(frame(req, 2), 0.03)
+    assert rx.state is E2EState.INIT  # INITIAL is no OK (R4.2 mapping): 1 OK < min_ok_init
+    rx.receive(frame(req, 2), 0.02)
+    assert rx.state is E2EState.VALID and rx.usable  # INIT -> VALID
+    # repeats are no errors ...
+    rx.receive(frame(req, 2), 0.025)
+    assert rx.state is E2EState.VALID and not rx.usable  # but the repeated frame is not used
+    rx.receive(frame(req, 3), 0.03)
     assert rx.usable
-    # ... a burst is not
-    for t in (0.04, 0.05):
+    # ... a burst of CRC errors is: VALID -> INVALID
+    for t in (0.035, 0.036, 0.037):
         rx.receive(b"\x00" * 8, t)
     assert rx.state is E2EState.INVALID and not rx.usable
-    feed(rx, req, [3, 4], t0=0.06)
-    assert rx.state is E2EState.INVALID
-    rx.receive(frame(req, 5), 0.08)
+    # INVALID -> VALID once ErrorCount <= max_errors_invalid (= max_errors_valid) and 3 OKs
+    got = [rx.receive(frame(req, c), 0.04 + i * 0.01) and rx.state for i, c in
+           enumerate([4, 5, 6, 7, 8, 9])]
+    assert got[:3] == [E2EState.INVALID] * 3  # 3 errors still in the window of 8
+    assert E2EState.VALID in got
     assert rx.state is E2EState.VALID and rx.usable
+
+
+def test_init_to_invalid_on_errors(req):
+    rx = E2EReceiver(req, E2EConfig(max_errors_init=0, min_ok_init=3))
+    rx.receive(frame(req, 0), 0.0)
+    rx.receive(b"\x01" * 8, 0.001)
+    assert rx.state is E2EState.INVALID
+
+
+def test_valid_to_invalid_when_ok_count_falls_below_min_ok_valid(req):
+    rx = E2EReceiver(req, E2EConfig(window_size=3, min_ok_valid=1))
+    feed(rx, req, [0, 1])
+    assert rx.state is E2EState.VALID
+    # a sender whose counter jumps by 5 every cycle: WRONGSEQUENCE pushes the OKs out
+    feed(rx, req, [6, 11, 0], t0=0.02)
+    assert rx.state is E2EState.INVALID
 
 
 def test_timeout_gives_nodata(req):
     rx = E2EReceiver(req, E2EConfig(timeout_s=0.05))
+    assert rx.poll(1.0) is None  # never started: nothing to time out
     feed(rx, req, [0, 1, 2])
-    assert rx.poll(0.06) is None
+    assert rx.poll(0.07) is None  # 0.05 after the last frame: not yet
     assert rx.poll(0.0701) is E2EStatus.NODATA
     assert rx.state is E2EState.NODATA and not rx.usable
     assert rx.poll(0.2) is None  # reported once per outage
     assert rx.receive(frame(req, 9), 0.3) is E2EStatus.INITIAL
+
+
+def test_config_rejects_nonsense():
+    for kwargs in ({"max_delta_counter": 0}, {"max_delta_counter": 15}, {"timeout_s": 0},
+                   {"timeout_s": True}, {"window_size": 0}, {"min_ok_init": 0},
+                   {"min_ok_invalid": 0}, {"max_errors_valid": 8}, {"min_ok_valid": 9},
+                   {"max_errors_init": 8}, {"max_errors_invalid": -1}, {"sync_counter_init": 15},
+                   {"max_no_new_or_repeated_data": 15}, {"cycle_s": 0}, {"cycle_s": True},
+                   {"cycle_tolerance": 1.0}, {"cycle_tolerance": "x"}, {"window_size": 2.5}):
+        with pytest.raises(ValueError):
+            E2EConfig(**kwargs)
+
+
+def test_cycle_comes_from_the_dbc_or_the_config(db, req):
+    import cantools
+    assert E2EReceiver(req)._cycle_s == pytest.approx(0.01)
+    assert E2EReceiver(req, E2EConfig(cycle_s=0.1))._cycle_s == pytest.approx(0.1)
+    db2 = cantools.database.load_string(
+        'VERSION ""\nBU_: A\nBO_ 5 X: 8 A\n SG_ S : 0|8@1+ (1,0) [0|255] "" A\n'
+        'BA_DEF_ BO_ "E2E_DataIDList" STRING ;\nBA_DEF_DEF_ "E2E_DataIDList" "";\n'
+        'BA_ "E2E_DataIDList" BO_ 5 "0,1,2,3,4,5,6,7,8,9,A,B,C,D,E,F";\n', strict=True)
+    msg = db2.messages[0]
+    with pytest.raises(ValueError, match="GenMsgCycleTime"):
+        E2EReceiver(msg)
+    rx = E2EReceiver(msg, E2EConfig(cycle_s=0.02))
+    rx.reset()
+    assert rx.state is E2EState.NODATA and rx.sync_counter == 0
 
 
 def test_garbage_alone_never_leaves_nodata(req):
@@ -134,7 +262,7 @@ def test_message_without_data_ids_is_rejected_up_front(db):
 @given(st.lists(st.binary(min_size=0, max_size=9), max_size=40))
 def test_random_payloads_never_usable(db, payloads):
     """Random bytes essentially never carry a valid CRC; even when one does by chance, a single
-    frame cannot make the receiver usable (it needs min_ok_init good frames in sequence)."""
+    frame cannot make the receiver usable (INITIAL is never used)."""
     req = db.get_message_by_name("VCAS_BRAKE_REQUEST")
     rx = E2EReceiver(req)
     for i, p in enumerate(payloads):

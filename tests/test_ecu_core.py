@@ -171,8 +171,12 @@ def test_hydraulic_params_and_limits_reject_nonsense():
         EcuLimits(request_timeout_s=float("nan"))
     with pytest.raises(ValueError):
         EcuLimits(pedal_released_max_pct=50.0)  # above the override threshold: no exit
-    with pytest.raises(ValueError):
-        EcuLimits(second_sender_seq_errors_min=9, second_sender_window_frames=8)
+    with pytest.raises(ValueError, match="foreign_sender_action"):
+        EcuLimits(foreign_sender_action="ignore")
+    with pytest.raises(ValueError, match="foreign_alive_s"):
+        EcuLimits(foreign_alive_s=0.2, foreign_sequence_live_s=0.1)
+    with pytest.raises(ValueError, match="foreign_confirm_frames"):
+        EcuLimits(foreign_confirm_frames=0)
     with pytest.raises(TypeError):
         EcuLimits(arm_speed_min_kmh="5")
 

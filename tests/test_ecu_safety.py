@@ -411,18 +411,25 @@ def test_override_release_leaves_hydraulics_to_decay(db):
 
 
 # -- second sender -------------------------------------------------------------------------------
-@pytest.mark.parametrize("offset", [0, 1, 2, 3, 8, 15])
-def test_second_sender_interleaving_counters_latches_fault(db, offset):
+@pytest.mark.parametrize("offset, dtc, cycles", [
+    (0, "FOREIGN_FLOOD", 9), (1, "FOREIGN_FLOOD", 9),  # lock-step with ours: only the rate shows it
+    (2, "FOREIGN_SEQUENCE", 3), (3, "FOREIGN_SEQUENCE", 3), (8, "FOREIGN_SEQUENCE", 3),
+    (15, "FOREIGN_SEQUENCE", 3)])
+def test_second_sender_interleaving_counters_latches_fault(db, offset, dtc, cycles):
     s = engaged(db, decel=6.0)
     other = (s.req_counter + offset) % 16
-    for k in range(10):
+    for k in range(12):
         s.step([s.dynamics(), s.request("FULL", 6.0), s.request("FULL", 10.0, counter=other)])
         other = (other + 1) % 16
         if s.ecu.state == "FAULT":
             break
     assert s.ecu.state == "FAULT", f"not detected within {k + 1} cycles"
-    assert k < 5
+    assert k < cycles
     assert s.ecu.reject_reason == "SECOND_SENDER" and s.ecu.counters["SECOND_SENDER"] == 1
+    assert s.ecu.dtc == dtc and s.ecu.foreign_sender
+    rep = s.ecu.foreign
+    assert rep["dtc"] == dtc and rep["action"] == "latch" and rep["frames"] >= 1
+    assert rep["first_seen_s"] <= s.t
     c0 = s.ecu.commanded_decel_mps2
     s.cycle("FULL", 6.0, n=5)  # the genuine sender alone again: FAULT stays latched
     assert s.ecu.state == "FAULT" and not s.ecu.request_accepted
@@ -590,6 +597,7 @@ class _Fuzzer:
     def __init__(self, sim):
         self.sim = sim
         self.last_valid_counter = (sim.req_counter - 1) % 16  # boot's last NONE request
+        self.last_valid_t = sim.t
         self.honourable: list[tuple[float, float]] = []  # (time, target) of possible requests
 
     def build(self, spec, t):
@@ -622,9 +630,13 @@ class _Fuzzer:
             return
         counter = f.data[1] & 0x0F
         delta = (counter - self.last_valid_counter) % 16
+        # AUTOSAR E2E P02: MaxDeltaCounter = 2 + the 10 ms cycles that passed without new data
+        missed = max(0, int((t - self.last_valid_t) / 0.01 + 0.5) - 1)
         self.last_valid_counter = counter
+        if delta:
+            self.last_valid_t = t
         raw = REQ.decode(f.data, decode_choices=False, scaling=False)
-        if delta in (1, 2) and raw["REQUEST_MODE"] in (3, 4) and raw["TARGET_DECEL"] <= 500:
+        if 1 <= delta <= 2 + missed and raw["REQUEST_MODE"] in (3, 4) and raw["TARGET_DECEL"] <= 500:
             self.honourable.append((t, raw["TARGET_DECEL"] * TARGET_DECEL_STEP_MPS2))
 
 

@@ -308,7 +308,7 @@ class BrakeEcu:
         self._foreign: dict | None = None  # the foreign-sender report (see .foreign)
         self._foreign_active_us: int | None = None  # last time foreign evidence was seen
         self._dtc = "NONE"
-        self._rate_ts: deque[float] = deque()
+        self._rate_ts: dict[int, deque[float]] = {}  # per counter sequence: frame times
         self._counters = {name: 0 for name in _REJECTS[1:] + _EXTRA_COUNTERS}
 
     # -- read-only view ------------------------------------------------------------------------
@@ -518,12 +518,16 @@ class BrakeEcu:
         (whose sequence is ``seq``), or None.
 
         FOREIGN_SEQUENCE: two confirmed counter sequences sending side by side; FOREIGN_FLOOD:
-        more CRC-valid frames within request_rate_window_s than one sender sends. Loss can
+        more CRC-valid frames of one sequence within request_rate_window_s than one sender
+        sends (a node in lock-step with our counter merges into our sequence). Loss can
         cause neither: it removes frames, and the counter of the one sequence then advances
         by no more than the time that passed allows.
         """
         L = self.limits
-        rate = self._rate_ts
+        live = {q.ident for q in self._sequences.sequences}
+        for ident in [i for i in self._rate_ts if i not in live]:
+            del self._rate_ts[ident]  # the sequence was forgotten
+        rate = self._rate_ts.setdefault(seq.ident, deque())
         if rate and ts < rate[-1]:
             rate.clear()  # the timestamp clock jumped back: start a new window, never guess
         rate.append(ts)

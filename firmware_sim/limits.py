@@ -90,7 +90,7 @@ class EcuLimits:
     # latch: FAULT, latched until power cycle (AEB on CAN lost, never spoofed); keep: keep
     # honouring the sequence qualified before the intruder, reject the others (README).
     foreign_sender_action: str = "latch"
-    # VCAS_BRAKE_REQUEST rate: window over the frames' bus timestamps ...
+    # VCAS_BRAKE_REQUEST rate of one counter sequence: window over the frames' bus timestamps ...
     request_rate_window_s: float = 0.1
     # ... more CRC-valid request frames than this inside it -> DTC FOREIGN_FLOOD (one sender: 10 cyclic + 1 at
     # the window edge + one extra per REQUEST_MODE change; two senders: 20).

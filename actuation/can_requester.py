@@ -115,7 +115,7 @@ class CanConfig:
     e2e_max_delta_counter: int = 2  # counter jump still accepted (2 = one lost frame tolerated)
     e2e_window_size: int = 8  # E2E state machine: statuses remembered
     e2e_max_errors_valid: int = 2  # more errors than this in the window -> INVALID
-    e2e_min_ok_init: int = 2  # good frames before the first one is used
+    e2e_min_ok_init: int = 1  # OK frames after the INITIAL one (never used) before data is used
     e2e_min_ok_invalid: int = 3  # consecutive good frames to recover from INVALID
     send_timeout_s: float = 0.005  # bus.send timeout for immediate and final frames
     send_error_hold_cycles: int = 3  # send_failing stays set this many request cycles

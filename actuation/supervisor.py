@@ -22,6 +22,13 @@ Reactions (see README "Actuation" for the table):
   FAULT_CODE), system DEGRADED; the PWM path, the independent second channel, keeps acting on the
   policy. The CAN requests keep carrying the policy's command (an ECU whose status frames are lost
   may still be listening) unless ``release_can_when_degraded``.
+* **ECU implausible** (:mod:`actuation.plausibility`): the ECU's ECU_STATE or COMMANDED_DECEL
+  does not follow the request within ``plausibility_time_s`` -> fault ECU_IMPLAUSIBLE, latched
+  until restart: heartbeat ECU_IMPLAUSIBLE, CAN sends NONE, PWM path only, logged once.
+* **Foreign node on the request id**: a VCAS_BRAKE_REQUEST frame this node did not send (a bus
+  never hands a node its own frames) or the ECU's FOREIGN_SENDER flag -> heartbeat
+  FOREIGN_REQUEST and FAULT_CODE FOREIGN_SENDER while it lasts (``foreign_hold_s``), logged at
+  once with how many frames, since when and the latest counter/mode.
 * **Shutdown** on exit, SIGTERM (:func:`install_signal_handlers`) or any exception in
   ``update``/``tick`` or in a ``with`` block: PWM closed at 0 %, one last NONE request
   (reason SHUTDOWN), requester stopped, the bus shut down when the supervisor owns it.
@@ -47,6 +54,7 @@ import can
 
 from actuation.can_requester import BrakeRequester, EcuFeedback, HeartbeatState
 from actuation.command import BrakeCommand, BrakeReason, RequestMode
+from actuation.plausibility import PlausibilityConfig, PlausibilityMonitor
 from actuation.policy import BrakePolicy
 from actuation.pwm import PwmOutput, make_pwm
 from vcas.errors import UserError
@@ -89,10 +97,15 @@ class SupervisorConfig:
     restamp_assessments: bool = False  # True: use arrival time (perception on another clock)
     release_can_when_degraded: bool = False  # True: CAN sends NONE while the ECU is lost/FAULT
     reject_persist_s: float = 0.05  # ECU rejecting our frames (CRC/COUNTER/DLC) this long -> degraded
+    plausibility_time_s: float = 0.15  # ECU state/COMMANDED_DECEL must follow the request within
+    plausibility_tolerance_mps2: float = 0.5  # COMMANDED_DECEL vs the requested TARGET_DECEL
+    plausibility_fall_mps3: float = 20.0  # slowest ramp-down the ECU may use (its fallback ramp)
+    foreign_hold_s: float = 1.0  # FOREIGN_REQUEST stays set this long after the last foreign frame
 
     def __post_init__(self) -> None:
         for name in ("frame_rate_hz", "startup_timeout_s", "tick_rate_hz", "rate_window_s",
-                     "reject_persist_s"):
+                     "reject_persist_s", "plausibility_time_s", "plausibility_tolerance_mps2",
+                     "plausibility_fall_mps3", "foreign_hold_s"):
             value = getattr(self, name)
             if isinstance(value, bool) or not isinstance(value, (int, float)) \
                     or not math.isfinite(value) or value <= 0:
@@ -106,6 +119,10 @@ class SupervisorConfig:
     @property
     def watchdog_timeout_s(self) -> float:
         return self.watchdog_periods / self.frame_rate_hz
+
+    def plausibility(self) -> PlausibilityConfig:
+        return PlausibilityConfig(self.plausibility_time_s, self.plausibility_tolerance_mps2,
+                                  self.plausibility_fall_mps3)
 
 
 #: BRAKE_ECU_STATUS.REJECT_REASON values that mean our request frames arrive damaged
@@ -130,6 +147,8 @@ class SupervisorStatus:
     can_command: BrakeCommand | None = None  # what the CAN requester was last given
     policy_problem: str | None = None  # why the policy released (stale, invalid, ...)
     timestamp_s: float = 0.0
+    ecu_implausible: str | None = None  # why the ECU's report did not follow the request
+    foreign_request: dict | None = None  # request-id frames another node sent (requester)
 
 
 class SupervisorStopped(RuntimeError):
@@ -253,6 +272,11 @@ class Supervisor:
         self._latched_fault: str | None = None  # CRASH / PWM_FAULT, kept into the final heartbeat
         self._last_now: float | None = None
         self._pwm_driven = False
+        self._plausibility = PlausibilityMonitor(config.plausibility())
+        self._implausible: str | None = None  # latched ECU_IMPLAUSIBLE: why
+        self._checked_fb_s: float | None = None  # timestamp of the last feedback checked
+        self._foreign: dict | None = None
+        self._foreign_logged = False
         self._sent_can: BrakeCommand | None = None
         self._sent_hb: HeartbeatState | None = None
         self._ticker: threading.Thread | None = None
@@ -493,7 +517,8 @@ class Supervisor:
         # even though the ECU itself is fine (a single reject, e.g. the first frame, is normal)
         mangled = (self._rejected_since is not None
                    and self._last_now - self._rejected_since >= self.config.reject_persist_s)
-        return lost or fault or timeout or mangled or self._can_bad(), lost, fault, timeout or mangled
+        degraded = lost or fault or timeout or mangled or self._can_bad() or bool(self._implausible)
+        return degraded, lost, fault, timeout or mangled
 
     def _fault_code(self, now: float) -> str:
         if self._latched_fault:
@@ -502,10 +527,14 @@ class Supervisor:
         fb = self._feedback
         if self._perception_stale(now) and not self._in_init(now):
             return "PERCEPTION_STALE"
+        if self._implausible:
+            return "ECU_IMPLAUSIBLE"
         if fault:
             return "ECU_FAULT"
         if lost:
             return "ECU_LOST"
+        if self._foreign_now(now):
+            return "FOREIGN_SENDER"
         if timeout or self._can_bad() or (fb is not None and fb.e2e_status in
                                           ("ERROR", "WRONGSEQUENCE", "REPEATED")):
             return "E2E_ERROR"
@@ -538,7 +567,46 @@ class Supervisor:
             ecu_lost=lost,
             can_degraded=degraded,
             pwm_active=self.pwm.duty_pct > 0.0,
+            ecu_implausible=bool(self._implausible),
+            foreign_request=self._foreign_now(now),
         )
+
+    def _foreign_now(self, now: float) -> bool:
+        """Foreign frames on the request id lately: seen by the requester or by the ECU."""
+        fb = self._feedback
+        if fb is not None and not fb.lost and fb.foreign_sender:
+            return True
+        rep = self._foreign
+        return rep is not None and now - rep["last_s"] <= self.config.foreign_hold_s
+
+    def _watch_foreign(self, now: float) -> None:
+        rep = getattr(self.requester, "foreign_requests", None)
+        if not isinstance(rep, dict):
+            return
+        self._foreign = rep
+        active = now - rep["last_s"] <= self.config.foreign_hold_s
+        if active and not self._foreign_logged:
+            log.error("foreign node on VCAS_BRAKE_REQUEST: %d frame(s) V-CAS did not send since "
+                      "t=%.3f s (latest counter %s, mode %s)", rep["frames"], rep["first_s"],
+                      rep["counter"], rep["mode"])
+            self._foreign_logged = True
+        elif not active and self._foreign_logged:
+            log.warning("foreign node on VCAS_BRAKE_REQUEST silent since t=%.3f s (%d frames "
+                        "in all)", rep["last_s"], rep["frames"])
+            self._foreign_logged = False
+
+    def _check_plausibility(self, now: float) -> None:
+        """Latch ECU_IMPLAUSIBLE when a fresh ECU status does not follow our request."""
+        fb = self._feedback
+        if self._implausible or fb is None or fb.lost or fb.timestamp_s is None \
+                or fb.timestamp_s == self._checked_fb_s:
+            return
+        self._checked_fb_s = fb.timestamp_s
+        why = self._plausibility.check(fb.timestamp_s, fb.state, fb.commanded_decel_mps2,
+                                       fb.request_accepted, fb.reject_reason)
+        if why is not None:
+            self._implausible = why
+            log.error("brake ECU implausible: %s -> CAN path released, PWM path only", why)
 
     def _drive_pwm(self, duty_pct: float) -> None:
         if self._pwm_driven and duty_pct == self.pwm.duty_pct:
@@ -579,6 +647,9 @@ class Supervisor:
                     self._rejected_since = None
                 elif self._rejected_since is None:
                     self._rejected_since = now
+        if req is not None and tick:
+            self._check_plausibility(now)
+            self._watch_foreign(now)
         fb = self._feedback
         override = fb is not None and not fb.lost and fb.state == "OVERRIDE"
         stale = self._perception_stale(now)
@@ -593,10 +664,14 @@ class Supervisor:
         can_cmd = cmd
         if degraded and self.config.release_can_when_degraded and cmd.mode is not RequestMode.NONE:
             can_cmd = BrakeCommand.release(cmd.reason, now)
+        if self._implausible and cmd.mode is not RequestMode.NONE:
+            can_cmd = BrakeCommand.release(cmd.reason, now)  # PWM path only
         if req is not None:
             if not _same_command(self._sent_can, can_cmd):
                 if self._can_call(req.set_command, can_cmd)[0]:
                     self._sent_can = can_cmd  # else: retried on the next step
+            sent = self._sent_can if self._sent_can is not None else can_cmd
+            self._plausibility.record(now, sent.mode, sent.target_decel_mps2)
             hb = self._heartbeat(now)
             if hb != self._sent_hb:
                 if self._can_call(req.set_heartbeat, hb)[0]:
@@ -608,7 +683,8 @@ class Supervisor:
             perception_stale=stale, driver_override=override, ecu_feedback=fb,
             fault_code=self._fault_code(now), system_state=self._system_state(now), ecu_lost=lost,
             perception_rate_hz=self._rate_hz(now), cameras_ok=self._cameras_ok,
-            can_command=can_cmd, policy_problem=self.policy.last_problem, timestamp_s=now)
+            can_command=can_cmd, policy_problem=self.policy.last_problem, timestamp_s=now,
+            ecu_implausible=self._implausible, foreign_request=self._foreign)
         return self._status
 
     # -- real-time loop ------------------------------------------------------------------------

@@ -81,7 +81,7 @@ def status_payload(db, counter, **values):
     msg = db.get_message_by_name("BRAKE_ECU_STATUS")
     sig = {"CRC": 0, "COUNTER": 0, "ECU_STATE": "ACTIVE", "ACTUAL_DECEL": 2.0,
            "BRAKE_PRESSURE": 20.0, "REQUEST_ACCEPTED": "ACCEPTED", "REJECT_REASON": "NONE",
-           "COMMANDED_DECEL": 4.0}
+           "COMMANDED_DECEL": 4.0, "DTC": "NONE", "FOREIGN_SENDER": 0}
     sig.update(values)
     return protect(msg, msg.encode(sig, strict=False), counter)
 
@@ -590,11 +590,13 @@ def test_error_burst_invalidates_until_recovery(monitor):
     feed(0.02, 1, ACTUAL_DECEL=1.0)
     for i, t in enumerate((0.03, 0.04, 0.05)):
         feed(t, 2 + i, corrupt=True)
-    # INVALID: even good frames are not used until min_ok_invalid (3) in a row
-    fb = feed(0.06, 2, ACTUAL_DECEL=2.0)
-    assert fb.e2e_state == "INVALID" and fb.actual_decel_mps2 == 1.0
-    feed(0.07, 3, ACTUAL_DECEL=2.0)
-    fb = feed(0.08, 4, ACTUAL_DECEL=2.0)
+    # INVALID (AUTOSAR E2E_SMCheck): good frames are not used until the window of 8 holds no
+    # more than e2e_max_errors_valid (2) errors and at least min_ok_invalid (3) OKs: the first
+    # error has to leave the window, which takes the 6th good frame
+    for k in range(5):
+        fb = feed(0.06 + k * 0.01, 2 + k, ACTUAL_DECEL=2.0)
+        assert fb.e2e_state == "INVALID" and fb.actual_decel_mps2 == 1.0
+    fb = feed(0.11, 7, ACTUAL_DECEL=2.0)
     assert fb.e2e_state == "VALID" and fb.actual_decel_mps2 == 2.0
 
 
@@ -797,7 +799,7 @@ def test_socketcan_cycle_immediate_frame_and_final_none(db, ids):
 
 
 @pytest.mark.parametrize("key, value, fragment", [
-    ("e2e_max_delta_counter", 0, "e2e_max_delta_counter must be within 1..14"),
+    ("e2e_max_delta_counter", 0, "e2e_max_delta_counter must be an integer within 1..14"),
     ("e2e_window_size", 0, "e2e_window_size"),
     ("send_error_hold_cycles", 0, "send_error_hold_cycles must be an integer in 1..100"),
 ])

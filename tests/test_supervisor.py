@@ -651,11 +651,16 @@ def drain(bus):
 
 
 class EcuStandIn:
-    """Sends BRAKE_ECU_STATUS by DBC signal name every 10 ms of the simulated clock."""
+    """Sends BRAKE_ECU_STATUS by DBC signal name every 10 ms of the simulated clock.
 
-    def __init__(self, db, bus):
+    ``follow``: a callable giving the request in force (a BrakeCommand); while ``state`` is
+    "ACTIVE" (the default) the stand-in then reports what a plausible ECU would: ACTIVE with
+    COMMANDED_DECEL = the target for a braking request, STANDBY otherwise."""
+
+    def __init__(self, db, bus, follow=None):
         self.msg = db.get_message_by_name("BRAKE_ECU_STATUS")
         self.bus = bus
+        self.follow = follow
         self.counter = 0
         self.state = "ACTIVE"
         self.next_s = 0.0
@@ -667,6 +672,11 @@ class EcuStandIn:
         self.next_s += 0.01
         values = {s.name: 0 for s in self.msg.signals}
         values.update(ECU_STATE=self.state, REQUEST_ACCEPTED="ACCEPTED")
+        cmd = self.follow() if self.follow is not None else None
+        if cmd is not None and self.state == "ACTIVE":
+            braking = cmd.mode >= M.PREFILL
+            values.update(ECU_STATE="ACTIVE" if braking else "STANDBY",
+                          COMMANDED_DECEL=cmd.target_decel_mps2 if cmd.mode >= M.PARTIAL else 0.0)
         data = protect(self.msg, self.msg.encode(values, strict=False), self.counter)
         self.counter = (self.counter + 1) % 16
         m = can.Message(arbitration_id=self.msg.frame_id, is_extended_id=False, data=data, timestamp=now)
@@ -679,7 +689,7 @@ def _manual_gateway(db, bus, ecu_bus, clock):
     requester = BrakeRequester(bus, db=db, clock=clock, scheduling="manual")
     pwm = SimulatedPwm(clock)
     sup = Supervisor(BrakePolicy(), pwm, requester, SupervisorConfig(frame_rate_hz=20.0), clock)
-    return requester, pwm, sup, EcuStandIn(db, ecu_bus)
+    return requester, pwm, sup, EcuStandIn(db, ecu_bus, follow=lambda: sup.status.can_command)
 
 
 def scripted_ramp(c_of_t, t_end, sup, ecu, clock, frame_dt=0.05, tick_dt=0.001, events=None,
@@ -725,7 +735,7 @@ def run_ramp_scenario(db, interface, channel):
         requester = BrakeRequester(bus, db=db, clock=clock, scheduling="manual")
         pwm = SimulatedPwm(clock)
         sup = Supervisor(BrakePolicy(), pwm, requester, SupervisorConfig(frame_rate_hz=20.0), clock)
-        ecu = EcuStandIn(db, ecu_bus)
+        ecu = EcuStandIn(db, ecu_bus, follow=lambda: sup.status.can_command)
         frames: list[can.Message] = []
         with sup:
             scripted_ramp(ramp, 3.5, sup, ecu, clock, listener=listener, frames=frames)

@@ -7,6 +7,16 @@ from pathlib import Path
 
 import can
 import pytest
+from hypothesis import HealthCheck, settings
+
+# Hypothesis profiles for the property tests that leave max_examples to the profile
+# (tests/test_properties.py): "default" a few hundred cases per test, "slow" (.ci/run:
+# pytest --hypothesis-profile=slow) 10,000 per test.
+settings.register_profile("default", max_examples=300, deadline=None,
+                          suppress_health_check=[HealthCheck.too_slow])
+settings.register_profile("slow", max_examples=10_000, deadline=None,
+                          suppress_health_check=[HealthCheck.too_slow, HealthCheck.data_too_large])
+settings.load_profile(os.environ.get("HYPOTHESIS_PROFILE", "default"))
 
 REPO = Path(__file__).resolve().parents[1]
 SHARED = REPO.parent / "shared"

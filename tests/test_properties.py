@@ -53,8 +53,8 @@ _step = st.tuples(
 
 @given(st.lists(_step, min_size=1, max_size=60))
 def test_ecu_never_latches_or_brakes_beyond_what_a_valid_request_asked(steps):
-    """One genuine sender through loss, delays, gaps in the firmware task, garbage, CRC errors
-    and out-of-range frames: the ECU never latches FAULT, never reports a DTC, never commands
+    """One genuine sender (one frame per cycle) through loss, gaps in the firmware task,
+    garbage, CRC errors and frames with a signal out of its DBC range: the ECU never latches FAULT, never reports a DTC, never commands
     more than a valid in-range request of the last request timeout asked for, and its rise per
     step stays within the rise rate over at most one task period; every status frame is E2E
     valid and decodes."""
@@ -70,11 +70,20 @@ def test_ecu_never_latches_or_brakes_beyond_what_a_valid_request_asked(steps):
         t = round(t + dt_ms / 1000, 6)
         frames = [dynamics(dyn_counter)]
         dyn_counter = (dyn_counter + 1) % 16
-        genuine = request(counter, mode, target_raw)
+        ranged = [arg for kind, arg in extras if kind == "range"]
+        if ranged:  # this cycle the sender sends a frame with one signal out of its DBC range
+            arg = ranged[0]
+            raw = dict(CONFIDENCE=dict(conf_raw=255), PWM_DUTY=dict(duty_raw=255),
+                       REASON=dict(reason=9), MODE=dict(), TARGET=dict())[arg]
+            tr = 520 if arg == "TARGET" else 500
+            genuine = request(counter, 7 if arg == "MODE" else 4, tr, **raw)
+            assert out_of_range(REQ, genuine.data) or tr > 500
+        else:
+            genuine = request(counter, mode, target_raw)
         counter = (counter + 1) % 16
         if kept:
             frames.append(genuine)
-            if mode in (3, 4):
+            if mode in (3, 4) and not ranged:
                 honourable.append((t, target_raw * 0.02))
         for kind, arg in extras:
             if kind == "garbage":
@@ -83,15 +92,6 @@ def test_ecu_never_latches_or_brakes_beyond_what_a_valid_request_asked(steps):
                 bad = bytearray(request(arg, 4, 500).data)
                 bad[0] ^= 0x5A
                 frames.append(Frame(REQ.frame_id, bytes(bad)))
-            else:  # a frame of the genuine sequence with one signal out of its DBC range
-                raw = dict(CONFIDENCE=dict(conf_raw=255), PWM_DUTY=dict(duty_raw=255),
-                           REASON=dict(reason=9), MODE=dict(), TARGET=dict())[arg]
-                m = 7 if arg == "MODE" else 4
-                tr = 520 if arg == "TARGET" else 500
-                f = request(counter, m, tr, **raw)
-                assert out_of_range(REQ, f.data) or tr > 500
-                counter = (counter + 1) % 16
-                frames.append(f)
         tx = ecu.step(t, frames)
         c = ecu.commanded_decel_mps2
         assert ecu.state != "FAULT" and ecu.dtc == "NONE" and ecu.counters["SECOND_SENDER"] == 0

@@ -264,13 +264,14 @@ def test_drop_30pct(tmp_path, db, baseline):
     # lost, never as a bad CRC or an E2E error (the elapsed time explains every jump)
     e2e = rep["e2e_trace"]["VCAS_BRAKE_REQUEST"]
     assert e2e["crc_errors"] == 0 and e2e["lost_tolerated"] == dropped and rep["e2e_errors"] == 0
-    # the ECU tolerates single losses (OKSOMELOST, honoured) and rejects the frame after a longer
-    # gap (WRONGSEQUENCE -> REJECT_REASON COUNTER), as it rejects every first frame (INITIAL)
+    # the ECU tolerates losses (OKSOMELOST, honoured: MaxDeltaCounter grows with every cycle
+    # without new data, so loss is never a WRONGSEQUENCE) and re-qualifies after a silence of
+    # more than 50 ms (INITIAL -> REJECT_REASON REQUALIFYING), as it does for every first frame
     ecu = rep["ecu_e2e"]["VCAS_BRAKE_REQUEST"]
     assert ecu["ERROR"] == 0 and ecu["REPEATED"] == 0
-    assert ecu["OKSOMELOST"] > 10 and ecu["WRONGSEQUENCE"] > 5
-    assert baseline["ecu_counters"]["COUNTER"] == baseline["ecu_e2e"]["VCAS_BRAKE_REQUEST"]["INITIAL"] == 1
-    assert rep["ecu_counters"]["COUNTER"] >= ecu["WRONGSEQUENCE"] + ecu["INITIAL"]
+    assert ecu["OKSOMELOST"] > 10 and ecu["WRONGSEQUENCE"] == 0
+    assert baseline["ecu_counters"]["REQUALIFYING"] == baseline["ecu_e2e"]["VCAS_BRAKE_REQUEST"]["INITIAL"] == 1
+    assert rep["ecu_counters"]["REQUALIFYING"] >= ecu["INITIAL"] and rep["ecu_counters"]["COUNTER"] == 0
     assert 0 < rep["ecu_counters"]["ACCEPTED"] <= ecu["OK"] + ecu["OKSOMELOST"]
     assert rep["ecu_counters"]["SECOND_SENDER"] == 0 and "FAULT" not in rep["ecu_states_seen"]
     frames, _ = _frames(db, rep)
@@ -295,10 +296,12 @@ def test_drop_30pct(tmp_path, db, baseline):
     hb = [(t, str(s["CAN_DEGRADED"]), str(s["FAULT_CODE"])) for t, n, s in frames
           if n == "VCAS_HEARTBEAT"]
     degraded = [t for t, d, code in hb if d == "DEGRADED"]
-    assert degraded and all(code == "E2E_ERROR" for t, d, code in hb if d == "DEGRADED")
+    # (a loss-only run may recover between two 100 ms heartbeats and show no DEGRADED at all)
+    assert all(code == "E2E_ERROR" for t, d, code in hb if d == "DEGRADED")
     for t in degraded:
-        assert [1 for ts, s, r, _ in st if t - 0.1 <= ts <= t and (s == "TIMEOUT" or r == "COUNTER")], t
-    assert rep["heartbeat_flags_seen"]["CAN_DEGRADED"] == len(degraded)
+        assert [1 for ts, s, r, _ in st if t - 0.1 <= ts <= t
+                and (s == "TIMEOUT" or r in ("COUNTER", "REQUALIFYING"))], t
+    assert rep["heartbeat_flags_seen"].get("CAN_DEGRADED", 0) == len(degraded)
     assert rep["gateway_final_fault_code"] == "NONE"
 
 
@@ -449,20 +452,22 @@ def test_all_requests_corrupt_never_brake_the_ecu_but_pwm_acts(tmp_path, db):
 
 
 @pytest.mark.parametrize("fault", ["stuck-counter", "skip-counter"])
-def test_counter_faults_latch_ecu_fault_and_degrade_the_can_path(tmp_path, db, fault):
+def test_counter_faults_time_out_the_ecu_and_degrade_the_can_path(tmp_path, db, fault):
+    """A frozen or skipping counter is a fault of the one sender, not a second node: E2E refuses
+    the data (REPEATED / WRONGSEQUENCE), the ECU times out and ramps down, nothing latches."""
     rep = _run(tmp_path, [fault])
     _assert_trace_complete(rep)
     frames, _ = _frames(db, rep)
     t0 = rep["gateway_first_brake_t_s"]
     st = _states(frames, "BRAKE_ECU_STATUS", "ECU_STATE")
-    fault_t = [t for t, s in st if s == "FAULT"]
-    assert fault_t and t0 < fault_t[0] < t0 + 0.1  # 4 bad sequences in a window of 8 frames
-    assert all(s == "FAULT" for t, s in st if t >= fault_t[0])  # latched
+    assert "FAULT" not in {s for _, s in st} and rep["ecu_counters"]["SECOND_SENDER"] == 0
+    timeout_t = [t for t, s in st if s == "TIMEOUT" and t > t0]
+    assert timeout_t and timeout_t[0] < t0 + 0.1  # 30 ms without usable data, plus the cycle
     decel_after = [float(s["ACTUAL_DECEL"]) for t, n, s in frames
-                   if n == "BRAKE_ECU_STATUS" and t > fault_t[0] + 0.3]
+                   if n == "BRAKE_ECU_STATUS" and t > timeout_t[0] + 0.6]
     assert max(decel_after) == 0.0
-    hb = [(t, s) for t, n, s in frames if n == "VCAS_HEARTBEAT" and t > fault_t[0] + 0.11]
-    assert hb and all(str(s["FAULT_CODE"]) == "ECU_FAULT" and str(s["CAN_DEGRADED"]) == "DEGRADED"
+    hb = [(t, s) for t, n, s in frames if n == "VCAS_HEARTBEAT" and t > timeout_t[0] + 0.11]
+    assert hb and all(str(s["FAULT_CODE"]) == "E2E_ERROR" and str(s["CAN_DEGRADED"]) == "DEGRADED"
                       for t, s in hb[:3])
     assert rep["max_pwm_duty_pct"] >= 60.0  # PWM path keeps acting on the policy
 

@@ -565,7 +565,9 @@ def test_hil_random_drops_are_lost_frames_not_wrong_sequences(capsys, tmp_path):
     rc, doc = inspect_json(capsys, trace)
     req = by_name(doc, "VCAS_BRAKE_REQUEST")
     assert doc["violations"]["e2e_wrong_sequence"] == 0 and req["e2e"]["wrong_sequence"] == 0
-    assert req["e2e"]["lost_frames"] == applied  # every dropped frame accounted for
+    # every dropped frame accounted for, but one dropped after the last recorded request frame
+    # leaves no gap to see
+    assert applied - 1 <= req["e2e"]["lost_frames"] <= applied
 
 
 @pytest.mark.skipif(not HIL, reason="hil/ not available in this checkout")

@@ -189,11 +189,8 @@ class E2EConfig:
         if isinstance(self.timeout_s, bool) or not isinstance(self.timeout_s, (int, float)) \
                 or not self.timeout_s > 0 or not math.isfinite(self.timeout_s):
             raise ValueError("timeout_s must be > 0")
-        if not isinstance(self.window_size, int) or self.window_size < 1 \
-                or self.min_ok_init < 1 or self.min_ok_invalid < 1:
-            raise ValueError("window_size, min_ok_init and min_ok_invalid must be >= 1")
-        if not 0 <= self.max_errors_valid < self.window_size:
-            raise ValueError("max_errors_valid must be within 0..window_size-1")
+        _int_in(self, "window_size", 1, 64)
+        _int_in(self, "max_errors_valid", 0, self.window_size - 1)
         for name in ("min_ok_init", "min_ok_invalid", "min_ok_valid"):
             _int_in(self, name, 0 if name == "min_ok_valid" else 1, self.window_size)
         for name in ("max_errors_init", "max_errors_invalid"):

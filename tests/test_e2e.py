@@ -269,3 +269,51 @@ def test_random_payloads_never_usable(db, payloads):
         rx.receive(p, i * 0.01)
         if rx.usable:
             assert rx.counts["INITIAL"] + rx.counts["OK"] + rx.counts["OKSOMELOST"] >= 2
+
+
+# -- tests added for surviving mutants (docs/mutation-report.md) ---------------------------------
+def test_protect_clears_the_whole_counter_nibble_and_keeps_two_byte_payloads(req):
+    data = protect(req, bytes([0, 0xFF] + [0] * 6), 0)
+    assert data[1] == 0xF0  # high nibble kept, low nibble exactly the counter
+    assert protect(req, b"\x00\x00", 1)[1] == 1  # 2 bytes are enough for Profile 2
+
+
+def test_sync_threshold_counts_no_new_data_exactly(req):
+    # MaxNoNewOrRepeatedData 0: the first frame after INITIAL is OK (counter reset to 0), ...
+    rx = E2EReceiver(req, E2EConfig(max_no_new_or_repeated_data=0, timeout_s=1.0))
+    assert feed(rx, req, [0, 1, 2]) == [E2EStatus.INITIAL, E2EStatus.OK, E2EStatus.OK]
+    # ... 2 repeats with MaxNoNewOrRepeatedData 2 are still fine, 3 are not
+    for repeats, expect in ((2, E2EStatus.OK), (3, E2EStatus.SYNC)):
+        rx = E2EReceiver(req, E2EConfig(max_no_new_or_repeated_data=2, timeout_s=1.0))
+        feed(rx, req, [0, 1])
+        for k in range(repeats):
+            rx.receive(frame(req, 1), 0.011 + k * 0.001)
+        assert rx.receive(frame(req, 2), 0.02) is expect
+
+
+def test_no_new_data_counter_saturates_at_14(req):
+    rx = E2EReceiver(req, E2EConfig(max_no_new_or_repeated_data=14, timeout_s=1.0))
+    feed(rx, req, [0, 1])
+    for k in range(20):  # 20 repeats within one cycle: the counter stops at 14 (<= 14: no SYNC)
+        rx.receive(frame(req, 1), 0.0101 + k * 0.0001)
+    assert rx.receive(frame(req, 2), 0.02) is E2EStatus.OK
+
+
+def test_config_boundaries_and_messages():
+    """Every limit accepted exactly at its edge and refused one beyond, naming the field."""
+    E2EConfig(window_size=1, max_errors_valid=0, min_ok_init=1, min_ok_invalid=1, min_ok_valid=0,
+              max_errors_init=0, max_errors_invalid=0, max_no_new_or_repeated_data=0,
+              sync_counter_init=0, cycle_tolerance=0.0, max_delta_counter=1)
+    E2EConfig(window_size=8, max_errors_valid=7, max_errors_init=7, max_errors_invalid=7,
+              min_ok_valid=8, min_ok_init=8, min_ok_invalid=8, max_no_new_or_repeated_data=14,
+              sync_counter_init=14, max_delta_counter=14, cycle_s=1e9)
+    for kwargs, field in (({"window_size": 0}, "window_size"), ({"min_ok_init": 9}, "min_ok_init"),
+                          ({"min_ok_invalid": 0}, "min_ok_invalid"),
+                          ({"max_errors_valid": 8}, "max_errors_valid"),
+                          ({"max_errors_init": 8}, "max_errors_init"),
+                          ({"min_ok_valid": -1}, "min_ok_valid"),
+                          ({"max_no_new_or_repeated_data": -1}, "max_no_new_or_repeated_data"),
+                          ({"timeout_s": 0}, "timeout_s"), ({"cycle_s": float("inf")}, "cycle_s"),
+                          ({"cycle_tolerance": -0.1}, "cycle_tolerance")):
+        with pytest.raises(ValueError, match=f"^{field} must"):
+            E2EConfig(**kwargs)

@@ -317,3 +317,30 @@ def test_config_boundaries_and_messages():
                           ({"cycle_tolerance": -0.1}, "cycle_tolerance")):
         with pytest.raises(ValueError, match=f"^{field} must"):
             E2EConfig(**kwargs)
+
+
+def test_reset_starts_over_with_an_initial_frame(req):
+    rx = E2EReceiver(req)
+    feed(rx, req, [0, 1, 2])
+    rx.reset()
+    assert rx.last_status is E2EStatus.NODATA and not rx.usable
+    assert rx.receive(frame(req, 3), 0.03) is E2EStatus.INITIAL
+
+
+def test_window_holds_exactly_window_size_statuses(req):
+    rx = E2EReceiver(req, E2EConfig(window_size=2, max_errors_valid=1, min_ok_valid=0,
+                                    min_ok_invalid=1))
+    feed(rx, req, [0, 1])
+    rx.receive(b"\x00" * 8, 0.02)
+    assert rx.state is E2EState.VALID  # 1 error of 2
+    rx.receive(b"\x00" * 8, 0.021)
+    assert rx.state is E2EState.INVALID  # 2 errors of 2
+
+
+def test_init_tolerates_exactly_max_errors_init(req):
+    rx = E2EReceiver(req, E2EConfig(max_errors_init=1, min_ok_init=3))
+    rx.receive(frame(req, 0), 0.0)
+    rx.receive(b"\x00" * 8, 0.001)
+    assert rx.state is E2EState.INIT  # 1 error: still allowed
+    rx.receive(b"\x00" * 8, 0.002)
+    assert rx.state is E2EState.INVALID

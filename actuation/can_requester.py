@@ -91,7 +91,8 @@ ECU_STATES = ("INIT", "STANDBY", "ACTIVE", "TIMEOUT", "OVERRIDE", "FAULT", "UNKN
 SYSTEM_STATES = ("INIT", "OK", "DEGRADED", "FAULT", "SHUTDOWN")
 #: FAULT_CODE names of the DBC's VCAS_HEARTBEAT (checked against the DBC when encoding).
 FAULT_CODES = ("NONE", "PERCEPTION_STALE", "CAMERA_LOST", "ECU_LOST", "ECU_FAULT", "E2E_ERROR",
-               "PWM_FAULT", "CONFIG", "DRIVER_OVERRIDE", "CRASH")
+               "PWM_FAULT", "CONFIG", "DRIVER_OVERRIDE", "CRASH", "ECU_IMPLAUSIBLE",
+               "FOREIGN_SENDER")
 
 _NOTIFIER_TIMEOUT_S = 0.05  # how often the Notifier thread re-checks for stop(); no effect on latency
 _MAX_DRAIN_PER_TICK = 1000  # manual mode: a flood cannot keep tick() from returning
@@ -121,7 +122,7 @@ class CanConfig:
     e2e_max_delta_counter: int = 2  # counter jump still accepted (2 = one lost frame tolerated)
     e2e_window_size: int = 8  # E2E state machine: statuses remembered
     e2e_max_errors_valid: int = 2  # more errors than this in the window -> INVALID
-    e2e_min_ok_init: int = 2  # good frames before the first one is used
+    e2e_min_ok_init: int = 1  # OK frames after the INITIAL one (never used) before data is used
     e2e_min_ok_invalid: int = 3  # consecutive good frames to recover from INVALID
     send_timeout_s: float = 0.005  # bus.send timeout for immediate and final frames
     send_error_hold_cycles: int = 3  # send_failing stays set this many request cycles
@@ -196,6 +197,8 @@ class EcuFeedback:
     lost: bool = False  # no usable frame for more than ecu_timeout_s
     timestamp_s: float | None = None  # requester clock time of the last usable frame
     e2e_state: str = "NODATA"  # E2E state machine: NODATA, INIT, VALID, INVALID
+    dtc: str = "NONE"  # DTC: the ECU's latest diagnostic trouble code
+    foreign_sender: bool = False  # FOREIGN_SENDER: the ECU sees a second sender on our id
 
     def __post_init__(self) -> None:
         if self.state not in ECU_STATES:
@@ -227,6 +230,8 @@ class HeartbeatState:
     # FCW_ACTIVE: the forward collision warning; the requester sets it from the command in force
     # (BrakeCommand.warning), whatever the supervisor's state says
     fcw_active: bool = False
+    ecu_implausible: bool = False  # ECU_IMPLAUSIBLE: the ECU did not follow the request
+    foreign_request: bool = False  # FOREIGN_REQUEST: request frames V-CAS did not send seen
 
     def __post_init__(self) -> None:
         if self.system_state not in SYSTEM_STATES:
@@ -241,7 +246,8 @@ class HeartbeatState:
             raise ValueError(f"perception_rate_hz must be finite and >= 0, got {self.perception_rate_hz!r}")
         if self.fault_code not in FAULT_CODES:
             raise ValueError(f"fault_code must be one of {', '.join(FAULT_CODES)}, got {self.fault_code!r}")
-        for name in ("perception_stale", "ecu_lost", "can_degraded", "pwm_active", "fcw_active"):
+        for name in ("perception_stale", "ecu_lost", "can_degraded", "pwm_active", "fcw_active",
+                     "ecu_implausible", "foreign_request"):
             object.__setattr__(self, name, bool(getattr(self, name)))
 
 
@@ -314,6 +320,8 @@ def heartbeat_signals(db, hb: HeartbeatState) -> dict:
         "CAN_DEGRADED": int(hb.can_degraded),
         "PWM_ACTIVE": int(hb.pwm_active),
         "FCW_ACTIVE": int(hb.fcw_active),
+        "ECU_IMPLAUSIBLE": int(hb.ecu_implausible),
+        "FOREIGN_REQUEST": int(hb.foreign_request),
     }
 
 
@@ -505,6 +513,8 @@ class BrakeRequester(can.Listener):
 
         self._status_msg = st
         self._status_id = (st.frame_id, st.is_extended_frame)
+        self._request_id = (req.frame_id, req.is_extended_frame)
+        self._foreign: dict | None = None  # request-id frames this node did not send
         self._rx_lock = threading.Lock()
         self._receiver = E2EReceiver(st, config.e2e_config())
         self._fb = EcuFeedback()
@@ -770,6 +780,8 @@ class BrakeRequester(can.Listener):
             time.sleep(0.01)
 
     def _receive(self, msg: can.Message, now: float) -> None:
+        if not msg.is_error_frame and (msg.arbitration_id, msg.is_extended_id) == self._request_id:
+            self._on_foreign_request(msg, now)
         secoc = self._request.secoc
         if secoc is not None and not msg.is_error_frame:
             # [can] secoc: only authenticated BRAKE_ECU_STATUS frames reach the E2E receiver
@@ -811,7 +823,38 @@ class BrakeRequester(can.Listener):
                 lost=False,
                 timestamp_s=now,
                 e2e_state=self._receiver.state.name,
+                dtc=str(d.get("DTC", "NONE")),
+                foreign_sender=d.get("FOREIGN_SENDER") in ("SEEN", 1),
             )
+
+    def _on_foreign_request(self, msg: can.Message, now: float) -> None:
+        """A VCAS_BRAKE_REQUEST frame on the bus: a bus does not hand a node its own frames, so
+        another node sent it. Recorded at once: how many, since when, the latest counter/mode."""
+        data = bytes(msg.data)
+        mode = counter = None
+        if len(data) == self._request.message.length:
+            try:
+                d = self._request.message.decode(data, decode_choices=True)
+                mode, counter = str(d["REQUEST_MODE"]), int(d["COUNTER"])
+            except Exception:  # noqa: BLE001 - undecodable: still a foreign frame
+                pass
+        with self._rx_lock:
+            rep = self._foreign
+            if rep is None:
+                rep = self._foreign = {"frames": 0, "first_s": now, "last_s": now,
+                                       "counter": None, "mode": None}
+                log.warning("foreign node on %s: a frame V-CAS did not send (counter %s, mode %s)",
+                            REQUEST, counter, mode)
+            rep["frames"] += 1
+            rep["last_s"] = now
+            rep["counter"], rep["mode"] = counter, mode
+
+    @property
+    def foreign_requests(self) -> dict | None:
+        """Request-id frames another node sent (``frames``, ``first_s``, ``last_s`` on the
+        requester clock, latest ``counter`` and ``mode``), None while there were none."""
+        with self._rx_lock:
+            return dict(self._foreign) if self._foreign is not None else None
 
     def _snapshot(self, e2e_status: str, now: float) -> EcuFeedback:
         """Previous values, new E2E status and loss flag. Caller holds ``self._rx_lock``."""
@@ -819,7 +862,7 @@ class BrakeRequester(can.Listener):
         return EcuFeedback(fb.state, fb.actual_decel_mps2, fb.commanded_decel_mps2,
                            fb.brake_pressure_bar, fb.request_accepted, fb.reject_reason,
                            e2e_status, self._is_lost(now), fb.timestamp_s,
-                           self._receiver.state.name)
+                           self._receiver.state.name, fb.dtc, fb.foreign_sender)
 
     def _is_lost(self, now: float) -> bool:
         ref = self._last_usable_s if self._last_usable_s is not None else self._started_s

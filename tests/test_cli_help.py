@@ -75,10 +75,10 @@ def test_vcas_run_takes_param_like_the_hil_commands(tmp_path, capsys):
 
 
 @pytest.mark.parametrize("param, fragment", [
-    ("risk.ttc_brake=2", "--param: [risk] unknown key 'ttc_brake' (did you mean 'ttc_brake_s'?)"),
+    ("risk.ttc_warn=2", "--param: [risk] unknown key 'ttc_warn' (did you mean 'ttc_warn_s'?)"),
     ("policy.max_age_s=5", "--param: [policy] max_age_s must be a number in 0.01..1 s, got 5.0"),
     ("risk=2", "--param risk=...: expected SECTION.KEY=VALUE"),
-    ("risk.ttc_brake_s", "--param 'risk.ttc_brake_s': expected key=value"),
+    ("risk.ttc_warn_s", "--param 'risk.ttc_warn_s': expected key=value"),
 ])
 def test_vcas_run_param_mistakes_are_one_line(capsys, param, fragment):
     assert main(["run", "--source", "x.mp4", "--param", param]) == 2

@@ -1,6 +1,6 @@
 """``--param SECTION.KEY=VALUE``: one config value on the command line, for every command that
 reads a config file (``vcas run``, ``vcas hil run``, ``vcas hil sweep``). Values are TOML
-(``risk.ttc_brake_s=1.6``, ``can.channel=can1`` as a bare word is the string ``"can1"``) and are
+(``risk.ttc_warn_s=3.0``, ``can.channel=can1`` as a bare word is the string ``"can1"``) and are
 checked like the file's: unknown keys by name, wrong types and ranges in one line."""
 from __future__ import annotations
 
@@ -14,7 +14,7 @@ __all__ = ["add_param_argument", "dotted", "load_config", "merge"]
 
 def add_param_argument(parser) -> None:
     parser.add_argument("--param", action="append", default=[], metavar="SECTION.KEY=VALUE",
-                        help="override one config value, e.g. risk.ttc_brake_s=1.6 (repeatable; "
+                        help="override one config value, e.g. risk.ttc_warn_s=3.0 (repeatable; "
                              "over --config)")
 
 

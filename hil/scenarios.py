@@ -176,25 +176,18 @@ def _target_final_kmh(s: "Scenario") -> float:
     return s.target_final_speed_kmh if s.target_final_speed_kmh >= 0 else math.inf
 
 
-def motion_signature(s: "Scenario", arm_speed_min_kmh: float | None = None) -> tuple:
+def motion_signature(s: "Scenario") -> tuple:
     """What the closed loop can tell apart between two runs; equal signatures are the same test.
 
     The camera sees only the target relative to the ego, so the absolute speeds cancel out
-    (a Galilean shift), except where the ECU sees them: it honours a new brake request only
-    above ``arm_speed_min_kmh`` (``firmware_sim.limits.EcuLimits``, 5 km/h), so a run whose
-    ego has to brake down into that band (the target ends below it: CCRs, CCRb) is not the run
-    whose ego ends at a target's 20 km/h (CCRm), although the relative motion is the same.
-    Measured: with ``[policy] min_hold_s = 0.5`` CCRs 50 km/h ends in a collision at 1.7 km/h
-    (brake released, refused again below 5 km/h) while CCRm 70 km/h, the same relative motion,
-    is avoided 3.3 m short. The signature: relative speed, start gap, the target's speed profile
-    (acceleration, when, by how much), its lateral geometry (overlap, lane offset, lane change),
-    the driver's pedal, the run's kind and (false-activation cases, where it is a hard stop)
-    its length, and on which side of the ECU's arming speed the ego starts and the target ends.
+    (a Galilean shift). The ECU does see EGO_SPEED (it honours a new request only above its
+    5 km/h arming speed), but the policy holds a brake in force to standstill, so that band never
+    decides a run: CCRm at v runs exactly as CCRs at v - 20 km/h (same first brake TTC, same
+    final gap; tests/test_hil_overlap.py runs the pair). The signature: relative speed, start
+    gap, the target's speed profile (acceleration, when, by how much), its lateral geometry
+    (overlap, lane offset, lane change), the driver's pedal, the run's kind and
+    (false-activation cases, where it is a hard stop) its length.
     """
-    if arm_speed_min_kmh is None:
-        from firmware_sim.limits import EcuLimits
-
-        arm_speed_min_kmh = EcuLimits().arm_speed_min_kmh
     final = _target_final_kmh(s)
     r6 = lambda x: round(x, 6)  # noqa: E731 - the same number typed two ways
     lane = (r6(s.lane_change_at_s), r6(s.lane_change_m), r6(s.lane_change_duration_s)) \
@@ -203,8 +196,7 @@ def motion_signature(s: "Scenario", arm_speed_min_kmh: float | None = None) -> t
             r6(s.target_accel_mps2), r6(s.target_accel_at_s) if s.target_accel_mps2 else 0.0,
             r6(final - s.target_speed_kmh) if math.isfinite(final) else math.inf,
             r6(s.target_start_y_m), lane, r6(s.accel_pedal_pct),
-            None if s.expect_brake else r6(s.duration_s),
-            s.expect_brake, s.ego_speed_kmh > arm_speed_min_kmh, final > arm_speed_min_kmh)
+            None if s.expect_brake else r6(s.duration_s), s.expect_brake)
 
 
 def distinct_groups(scenarios: typing.Iterable["Scenario"]) -> list[list["Scenario"]]:

@@ -63,22 +63,28 @@ def test_the_corridor_holds_the_target_at_every_overlap_and_not_in_the_next_lane
             assert frac.max() < cfg.corridor_min_overlap, (side, range_m, frac)
 
 
-def test_every_run_of_the_euro_ncap_suite_is_a_distinct_test():
+def test_the_euro_ncap_suite_counts_its_repeats():
     runs = euro_ncap_matrix()
-    assert count_distinct(runs) == len(runs) == 126
-    assert all(len(g) == 1 for g in distinct_groups(runs))
+    assert len(runs) == 126
+    groups = distinct_groups(runs)
+    assert count_distinct(runs) == len(groups) == 81
+    # the repeats are exactly the CCRm runs at v, each the CCRs run at v - 20 km/h
+    repeats = sorted(tuple(sorted(s.name for s in g)) for g in groups if len(g) > 1)
+    assert len(repeats) == 45
+    for ccrm, ccrs in repeats:
+        fam_m, v_m, ov_m = ccrm.split("-")
+        fam_s, v_s, ov_s = ccrs.split("-")
+        assert (fam_m, fam_s, ov_m) == ("ccrm", "ccrs", ov_s)
+        assert int(v_m[:-3]) - 20 == int(v_s[:-3])
 
 
-def test_the_signature_sees_through_a_galilean_shift_but_not_through_the_ecu_band():
+def test_the_signature_sees_through_a_galilean_shift():
     ccrm60 = next(s for s in euro_ncap_matrix() if s.name == "ccrm-60kmh-100pct")
-    # the same relative motion, both targets above the ECU's arming speed: one test
     faster = replace(ccrm60, name="x", ego_speed_kmh=70.0, target_speed_kmh=30.0)
     assert motion_signature(faster) == motion_signature(ccrm60)
     assert count_distinct([ccrm60, faster]) == 1
-    # CCRs at v - 20: the ego brakes into the band where the ECU refuses a new request
     ccrs40 = next(s for s in euro_ncap_matrix() if s.name == "ccrs-40kmh-100pct")
-    assert motion_signature(ccrs40)[:10] == motion_signature(ccrm60)[:10]
-    assert count_distinct([ccrm60, ccrs40]) == 2
+    assert count_distinct([ccrm60, ccrs40]) == 1
     # overlap, lane offset and a lane change each make a different test
     for change in ({"overlap_pct": 50.0}, {"overlap_pct": -50.0}, {"lane_offset_m": 0.5},
                    {"lane_change_at_s": 1.0, "lane_change_m": 1.0}):
@@ -86,15 +92,12 @@ def test_the_signature_sees_through_a_galilean_shift_but_not_through_the_ecu_ban
 
 
 @pytest.mark.slow
-def test_ccrs_and_ccrm_with_the_same_relative_motion_can_end_differently(tmp_path):
-    # why the ECU band is in the signature: with a short brake hold the CCRs ego is released
-    # near standstill and refused again below 5 km/h; the CCRm ego never gets there
-    from vcas.config import AppConfig
-
-    app = AppConfig({"policy": {"min_hold_s": 0.5}}, source="test")
+def test_ccrs_and_ccrm_with_the_same_relative_motion_end_the_same(tmp_path):
+    # why the ECU's arming band is not in the signature: the brake in force is held to
+    # standstill, so the CCRs ego braking down through 5 km/h runs as the CCRm ego does
     reps = {}
     for name, v in (("ccrs", 50), ("ccrm", 70)):
         scn = apply_overrides(get_scenario(name), [f"ego_speed_kmh={v}"])
-        reps[name] = run(RunOptions(scn, tmp_path / name, plot=False, app_config=app))
-    assert reps["ccrs"]["first_brake_ttc_s"] == reps["ccrm"]["first_brake_ttc_s"]
-    assert (reps["ccrs"]["collision"], reps["ccrm"]["collision"]) == (True, False)
+        reps[name] = run(RunOptions(scn, tmp_path / name, plot=False))
+    for key in ("first_brake_ttc_s", "first_warning_ttc_s", "collision", "min_gap_m"):
+        assert reps["ccrs"][key] == reps["ccrm"][key], key

@@ -262,7 +262,10 @@ def test_drop_30pct(tmp_path, db, baseline):
     # the losses are visible in the trace as counter gaps, each dropped frame counted once as
     # lost, never as a bad CRC or an E2E error (the elapsed time explains every jump)
     e2e = rep["e2e_trace"]["VCAS_BRAKE_REQUEST"]
-    assert e2e["crc_errors"] == 0 and e2e["lost_tolerated"] == dropped and rep["e2e_errors"] == 0
+    # (a frame dropped after the last request on the bus leaves no gap to see: the seeded run
+    # drops exactly one there)
+    assert e2e["crc_errors"] == 0 and rep["e2e_errors"] == 0
+    assert dropped - 1 <= e2e["lost_tolerated"] <= dropped
     # the ECU tolerates losses (OKSOMELOST, honoured: MaxDeltaCounter grows with every cycle
     # without new data, so loss is never a WRONGSEQUENCE) and re-qualifies after a silence of
     # more than 50 ms (INITIAL -> REJECT_REASON REQUALIFYING), as it does for every first frame
@@ -392,7 +395,10 @@ def test_the_report_counts_exactly_the_injected_crc_errors_like_the_inspector(tm
     assert rep["e2e_errors"] == injected == e2e["crc_errors"]
     assert e2e["wrong_sequence"] == e2e["repeated"] == 0
     if name in ("drop-burst", "drop"):
-        assert e2e["lost_tolerated"] == rep["fault_stats"][name] > 15
+        # every dropped frame is one lost frame, but one dropped after the last request on the
+        # bus leaves no gap to see
+        applied = rep["fault_stats"][name]
+        assert applied > 15 and applied - 1 <= e2e["lost_tolerated"] <= applied
     else:
         assert e2e["lost_tolerated"] == 0
         # the case that used to count twice: corrupted frames back to back

@@ -60,6 +60,7 @@ from pathlib import Path
 from hil.scenarios import Scenario, euro_ncap_matrix
 from hil.sweep_engines import ENGINES, execute
 from hil.sweep_plots import write_robustness_plot, write_summary_plot
+from vcas.cli.params import merge
 from vcas.errors import UserError
 
 __all__ = ["ENGINES", "ROBUSTNESS", "SUITES", "VOLATILE_KEYS", "RunSpec", "SweepInterrupted",
@@ -109,13 +110,6 @@ class RunSpec:
 
 
 # -- suites --------------------------------------------------------------------------------------
-def _merge(base: dict, extra: dict) -> dict:
-    out = dict(base)
-    for k, v in extra.items():
-        out[k] = _merge(out[k], v) if isinstance(v, dict) and isinstance(out.get(k), dict) else v
-    return out
-
-
 def plan(name: str, bench_data: dict | None = None) -> list[RunSpec]:
     """The runs of a suite, in suite order."""
     if name == "euro-ncap":
@@ -348,7 +342,7 @@ def run_sweep(name: str, out_dir: Path, *, jobs: int = 2, scorer: str = "ttc",
     code = code_fingerprint()
     jobs_list = []
     for s in specs:
-        bench = _merge(bench_data or {}, s.bench)
+        bench = merge(bench_data or {}, s.bench)
         key = _run_key({"scenario": {"name": s.scenario.name, **s.scenario.parameters()},
                         "scorer": scorer, "sensor": sensor, "config": config_data or {},
                         "bench": bench, "plots": plots, "code": code})

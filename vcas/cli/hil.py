@@ -21,6 +21,7 @@ import sys
 from pathlib import Path
 
 from vcas.cli.busargs import BUS_METAVAR, add_bus_arguments, split_bus_spec
+from vcas.cli.params import dotted, merge
 from vcas.errors import ConfigError, UserError
 
 __all__ = ["add_subparser", "handler"]
@@ -125,49 +126,15 @@ def _common(p: argparse.ArgumentParser) -> None:
 
 
 # -- parsing helpers ---------------------------------------------------------------------------
-def _toml_value(text: str, where: str):
-    from vcas.config import tomllib
-
-    try:
-        return tomllib.loads(f"v = {text}")["v"]
-    except tomllib.TOMLDecodeError:
-        return text  # a bare word: a string
-
-
-def _dotted(items, option: str) -> dict:
-    """["a.b=1", "c=x"] -> {"a": {"b": 1}, "c": "x"} with TOML-typed values."""
-    out: dict = {}
-    for item in items or ():
-        key, sep, value = item.partition("=")
-        key = key.strip()
-        if not sep or not key or not value.strip():
-            raise UserError(f"{option} {item!r}: expected key=value")
-        parts = key.split(".")
-        d = out
-        for part in parts[:-1]:
-            d = d.setdefault(part, {})
-            if not isinstance(d, dict):
-                raise UserError(f"{option} {item!r}: '{part}' is not a table")
-        d[parts[-1]] = _toml_value(value.strip(), key)
-    return out
-
-
-def _merge(base: dict, extra: dict) -> dict:
-    out = dict(base)
-    for k, v in extra.items():
-        out[k] = _merge(out[k], v) if isinstance(v, dict) and isinstance(out.get(k), dict) else v
-    return out
-
-
 def _config_data(args) -> dict:
     from vcas.config import load_toml
 
     data = load_toml(args.config) if args.config else {}
-    params = _dotted(args.param, "--param")
+    params = dotted(args.param, "--param")
     for section, table in params.items():
         if not isinstance(table, dict):
             raise UserError(f"--param {section}=...: expected SECTION.KEY=VALUE")
-    return _merge(data, params)
+    return merge(data, params)
 
 
 def _app_config(data: dict, args):
@@ -181,7 +148,7 @@ def _bench(args):
     from hil.runner import BenchConfig
     from vcas.config import build
 
-    data = _dotted(args.bench, "--bench")
+    data = dotted(args.bench, "--bench")
     return build(BenchConfig, data, where="", source="--bench"), data
 
 

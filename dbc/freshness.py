@@ -136,11 +136,6 @@ class FreshnessManager:
             self._background()
         return v
 
-    def peek_tx(self, name: str) -> int:
-        """The value :meth:`next_tx` would return next (not reserved)."""
-        with self._lock:
-            return self._tx_next.get(name, 0)
-
     # -- receiver ------------------------------------------------------------------------------
     def rx_last(self, name: str) -> int | None:
         """Last accepted value of ``name`` (None: never synchronised, accept a sync first)."""

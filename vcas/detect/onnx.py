@@ -42,13 +42,44 @@ INPUT_NAME = "pixel_values"
 OUTPUT_NAMES = ("logits", "pred_boxes")
 
 
-def _import_ort():
+def _import_ort(detector: str = "onnx"):
     try:
         import onnxruntime as ort
     except ImportError:
-        raise UserError("detector onnx needs onnxruntime: pip install onnxruntime "
+        raise UserError(f"detector {detector} needs onnxruntime: pip install onnxruntime "
                         "(onnxruntime-gpu on a CUDA machine; on a Jetson the JetPack wheel)") from None
     return ort
+
+
+def open_session(p: Path, config, detector: str, load_error, *, spin_on_cpu: bool = True):
+    """An onnxruntime session of the model file ``p`` on the best providers for ``config``
+    (:func:`choose_providers`; TensorRT with its engine cache beside the model), or a one-line
+    :class:`UserError`: ``load_error(first line of onnxruntime's message)`` is its text.
+    ``spin_on_cpu=False``: on the CPU provider alone, no busy-waiting worker threads between
+    runs."""
+    ort = _import_ort(detector)
+    so = ort.SessionOptions()
+    so.log_severity_level = 3  # warnings about unused initialisers etc. are not for a car
+    if config.threads:
+        so.intra_op_num_threads = config.threads
+    providers = choose_providers(ort.get_available_providers(), config.onnx_providers,
+                                 config.device)
+    if not spin_on_cpu and providers == ["CPUExecutionProvider"]:
+        so.add_session_config_entry("session.intra_op.allow_spinning", "0")
+    opts = []
+    for prov in providers:
+        if prov == "TensorrtExecutionProvider":
+            cache = p.parent / (p.stem + ".trt-cache")
+            opts.append({"trt_fp16_enable": bool(config.half_precision),
+                         "trt_engine_cache_enable": True,
+                         "trt_engine_cache_path": str(cache)})
+        else:
+            opts.append({})
+    try:
+        return ort.InferenceSession(str(p), so, providers=providers, provider_options=opts)
+    except Exception as exc:  # onnxruntime raises its own Fail/InvalidGraph types
+        first = str(exc).strip().splitlines()[0] if str(exc).strip() else type(exc).__name__
+        raise UserError(load_error(first)) from None
 
 
 def choose_providers(available: list[str], wanted: tuple[str, ...] = (),
@@ -80,29 +111,9 @@ class OnnxDetector(QueryDetector):
             raise UserError(f"detector: ONNX model '{p}' " +
                             ("is a directory (a checkpoint? use rtdetr:DIR)" if p.is_dir()
                              else "does not exist"))
-        ort = _import_ort()
         self.path = p
-        so = ort.SessionOptions()
-        so.log_severity_level = 3  # warnings about unused initialisers etc. are not for a car
-        if config.threads:
-            so.intra_op_num_threads = config.threads
-        providers = choose_providers(ort.get_available_providers(), config.onnx_providers,
-                                     config.device)
-        opts = []
-        for prov in providers:
-            if prov == "TensorrtExecutionProvider":
-                cache = p.parent / (p.stem + ".trt-cache")
-                opts.append({"trt_fp16_enable": bool(config.half_precision),
-                             "trt_engine_cache_enable": True,
-                             "trt_engine_cache_path": str(cache)})
-            else:
-                opts.append({})
-        try:
-            self.session = ort.InferenceSession(str(p), so, providers=providers,
-                                                provider_options=opts)
-        except Exception as exc:  # onnxruntime raises its own Fail/InvalidGraph types
-            first = str(exc).strip().splitlines()[0] if str(exc).strip() else type(exc).__name__
-            raise UserError(f"detector: cannot load ONNX model '{p}': {first}") from None
+        self.session = open_session(
+            p, config, "onnx", lambda first: f"detector: cannot load ONNX model '{p}': {first}")
         self.providers = self.session.get_providers()
         self.device = "cpu" if self.providers == ["CPUExecutionProvider"] else "cuda"
         inp = self.session.get_inputs()[0]

@@ -228,46 +228,20 @@ class YoloxDetector(Detector):
 
     def __init__(self, path: str, config: DetectorConfig = DetectorConfig()) -> None:
         super().__init__(config)
-        from vcas.detect.onnx import choose_providers
+        from vcas.detect.onnx import open_session
 
         p = Path(path)
         if not p.is_file():
             raise UserError(f"detector: YOLOX model '{p}' " +
                             ("is a directory; yolox:FILE needs an .onnx file" if p.is_dir()
                              else "does not exist"))
-        try:
-            import onnxruntime as ort
-        except ImportError:
-            raise UserError("detector yolox needs onnxruntime: pip install onnxruntime "
-                            "(onnxruntime-gpu on a CUDA machine; on a Jetson the JetPack wheel)"
-                            ) from None
         self.path = p
-        so = ort.SessionOptions()
-        so.log_severity_level = 3
-        if config.threads:
-            so.intra_op_num_threads = config.threads
-        providers = choose_providers(ort.get_available_providers(), config.onnx_providers,
-                                     config.device)
-        if providers == ["CPUExecutionProvider"]:
-            # no busy-waiting worker threads between runs: they would spin on the cores that
-            # tracking, overlay and the other tiles' preprocessing need (measured on the loaded
-            # 2-core machine: 2 threads 124-155 ms per 416 input spinning, 72-75 ms not)
-            so.add_session_config_entry("session.intra_op.allow_spinning", "0")
-        opts = []
-        for prov in providers:
-            if prov == "TensorrtExecutionProvider":
-                opts.append({"trt_fp16_enable": bool(config.half_precision),
-                             "trt_engine_cache_enable": True,
-                             "trt_engine_cache_path": str(p.parent / (p.stem + ".trt-cache"))})
-            else:
-                opts.append({})
-        try:
-            self.session = ort.InferenceSession(str(p), so, providers=providers,
-                                                provider_options=opts)
-        except Exception as exc:  # onnxruntime raises its own Fail/InvalidGraph types
-            first = str(exc).strip().splitlines()[0] if str(exc).strip() else type(exc).__name__
-            raise UserError(f"detector: cannot load '{p}' as ONNX ({first}); yolox:FILE "
-                            f"expects a YOLOX model: {LAYOUT}") from None
+        # spin_on_cpu=False: busy-waiting worker threads would spin on the cores that tracking,
+        # overlay and the other tiles' preprocessing need (measured on the loaded 2-core
+        # machine: 2 threads 124-155 ms per 416 input spinning, 72-75 ms not)
+        self.session = open_session(
+            p, config, "yolox", lambda first: f"detector: cannot load '{p}' as ONNX ({first}); "
+            f"yolox:FILE expects a YOLOX model: {LAYOUT}", spin_on_cpu=False)
         self.providers = self.session.get_providers()
         self.device = "cpu" if self.providers == ["CPUExecutionProvider"] else "cuda"
         self._check_layout(config)

@@ -187,3 +187,14 @@ def pytest_runtest_protocol(item, nextitem):
         item.ihook.pytest_runtest_logreport(report=r)
     item.ihook.pytest_runtest_logfinish(nodeid=item.nodeid, location=item.location)
     return True
+
+
+def dbc_variant(tmp_path, old: str, new: str):
+    """A copy of dbc/vcas.dbc with one piece of text replaced (the text must be there)."""
+    from dbc import DBC_PATH
+
+    text = DBC_PATH.read_text()
+    assert old in text, old
+    bad = tmp_path / "bad.dbc"
+    bad.write_text(text.replace(old, new))
+    return bad

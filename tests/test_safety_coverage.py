@@ -25,6 +25,7 @@ from dbc.secoc_link import SecOCReceiver, SecOCTransmitter
 from firmware_sim.core import Frame
 from firmware_sim.secoc_rx import EcuSecOC
 from firmware_sim.secoc_tx import EcuStatusAuth
+from conftest import dbc_variant as _variant
 
 #: TEST ONLY: derived from a public label; never provision a vehicle with it.
 KEY = hashlib.sha256(b"TEST-ONLY vcas safety coverage key").digest()[:16]
@@ -107,14 +108,6 @@ def test_parser_message_never_puts_raw_bytes_on_the_terminal(tmp_path):
 
 
 # -- DBC SecOC contract --------------------------------------------------------------------------
-def _variant(tmp_path, old, new):
-    text = DBC_PATH.read_text()
-    assert old in text, old
-    bad = tmp_path / "bad.dbc"
-    bad.write_text(text.replace(old, new))
-    return bad
-
-
 @pytest.mark.parametrize("old, new, message", [
     ('BA_ "SecOC_SyncMessage" BO_ 257 "BRAKE_ECU_STATUS_SYNC";',
      'BA_ "SecOC_SyncMessage" BO_ 257 "NOPE_SYNC";',

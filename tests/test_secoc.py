@@ -13,11 +13,13 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from dbc import DBC_PATH, ContractError, load_database
+from dbc import ContractError, load_database
 from dbc.freshness import (RX_BLOCK, FreshnessError, FreshnessExhausted, FreshnessManager,
                            reconstruct)
 from dbc.secoc import (PROTECTED, KeyFileError, KeyRing, SecOCKey, authenticator_input,
                        cmac_aes128, load_key_file, secoc_layouts, truncated_mac, write_key_file)
+
+from conftest import dbc_variant as _variant
 
 REPO = Path(__file__).resolve().parents[1]
 
@@ -59,14 +61,6 @@ def test_mac_bytes_are_the_leading_cmac_bytes_in_order(db):
     data = auth.encode({"FRESHNESS": 0xABC, "KEY_ID": 3, "MAC": 0x010203040506})
     assert data[2:] == bytes([1, 2, 3, 4, 5, 6])
     assert auth.decode(data) == {"FRESHNESS": 0xABC, "KEY_ID": 3, "MAC": 0x010203040506}
-
-
-def _variant(tmp_path, old, new):
-    text = DBC_PATH.read_text()
-    assert old in text, old
-    bad = tmp_path / "bad.dbc"
-    bad.write_text(text.replace(old, new))
-    return bad
 
 
 @pytest.mark.parametrize("old, new, message", [

@@ -156,13 +156,6 @@ def dashcam_dir():
 REALTIME_ATTEMPTS = 3
 
 
-# `pytest --hypothesis-profile=slow`: the SecOC attack tests generate >= 10,000 frames per kind
-# (they read the profile name); every other test keeps its own settings.
-from hypothesis import settings as _hyp_settings  # noqa: E402
-
-_hyp_settings.register_profile("slow", deadline=None)
-
-
 def pytest_configure(config):
     config.addinivalue_line("markers", "realtime: wall-clock test, retried on a scheduler stall")
 

@@ -476,6 +476,11 @@ class BrakeEcu:
                 or target > self._target_max + _EPS):
             self._reject_frame("RANGE")
             return
+        prev = self._req
+        if prev is None or now_us - prev.t_us > self._req_timeout_us:
+            # the request in force had lapsed before this frame (a step after a gap sees both
+            # at once): the brake it asks for rises from now, not from the lapsed request
+            self._rise_from_us = now_us
         self._req = _Request(mode, target, now_us)
         self._frame_reject = None
         self._evaluate(now_us, new_request=True)

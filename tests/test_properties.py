@@ -5,7 +5,7 @@ by default, 10,000 per test with ``--hypothesis-profile=slow`` (run by ``.ci/run
 """
 from __future__ import annotations
 
-from hypothesis import given, strategies as st
+from hypothesis import example, given, strategies as st
 
 from dbc import load_database, out_of_range
 from dbc.e2e import E2EConfig, E2EReceiver, E2EStatus, check_crc, protect
@@ -52,6 +52,10 @@ _step = st.tuples(
 
 
 @given(st.lists(_step, min_size=1, max_size=60))
+# found by the slow profile: a PARTIAL request, then the firmware task stalls 31 ms (past the
+# 30 ms request timeout) and sees the next frame of it: the brake rose over the whole stall
+@example(steps=[(10, True, 0, 0, []), (10, True, 0, 0, []), (10, True, 3, 251, []),
+                (31, True, 3, 251, [])])
 def test_ecu_never_latches_or_brakes_beyond_what_a_valid_request_asked(steps):
     """One genuine sender (one frame per cycle) through loss, gaps in the firmware task,
     garbage, CRC errors and frames with a signal out of its DBC range: the ECU never latches FAULT, never reports a DTC, never commands

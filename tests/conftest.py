@@ -191,3 +191,21 @@ def dbc_variant(tmp_path, old: str, new: str):
     bad = tmp_path / "bad.dbc"
     bad.write_text(text.replace(old, new))
     return bad
+
+
+@pytest.fixture
+def virtual_bus_pair():
+    """(tx, rx): two buses on a fresh python-can virtual channel; tx stamps its own times
+    (``preserve_timestamps``), as the gateway in manual scheduling does."""
+    import uuid
+
+    import can
+
+    ch = f"pair-{uuid.uuid4().hex[:12]}"
+    tx = can.Bus(interface="virtual", channel=ch, preserve_timestamps=True)
+    rx = can.Bus(interface="virtual", channel=ch)
+    try:
+        yield tx, rx
+    finally:
+        tx.shutdown()
+        rx.shutdown()

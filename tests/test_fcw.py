@@ -2,18 +2,10 @@
 (and REQUEST_MODE WARN in VCAS_BRAKE_REQUEST), decoded by DBC signal name."""
 from __future__ import annotations
 
-import itertools
-
-import can
-import pytest
-
 from actuation.can_requester import BrakeRequester, HeartbeatState, decode_message, heartbeat_signals
 from actuation.command import BrakeCommand, BrakeReason, RequestMode
 from actuation.policy import BrakePolicy
 from vcas.types import RiskAssessment, RiskReason
-
-_ids = itertools.count()
-
 
 class Clock:
     def __init__(self, t=10.0):
@@ -21,18 +13,6 @@ class Clock:
 
     def __call__(self):
         return self.t
-
-
-@pytest.fixture
-def buses():
-    ch = f"fcw-{next(_ids)}"
-    tx = can.Bus(interface="virtual", channel=ch, preserve_timestamps=True)
-    rx = can.Bus(interface="virtual", channel=ch)
-    try:
-        yield tx, rx
-    finally:
-        tx.shutdown()
-        rx.shutdown()
 
 
 def heartbeats(rx, db):
@@ -51,8 +31,8 @@ def test_dbc_declares_fcw_active_in_the_heartbeat(db):
     assert heartbeat_signals(db, HeartbeatState())["FCW_ACTIVE"] == 0
 
 
-def test_heartbeat_carries_the_warning_of_the_command_in_force(db, buses):
-    tx, rx = buses
+def test_heartbeat_carries_the_warning_of_the_command_in_force(db, virtual_bus_pair):
+    tx, rx = virtual_bus_pair
     clock = Clock()
     req = BrakeRequester(tx, db=db, clock=clock, scheduling="manual")
     req.start()
@@ -81,10 +61,10 @@ def test_heartbeat_carries_the_warning_of_the_command_in_force(db, buses):
         req.stop()
 
 
-def test_policy_to_bus_warning_then_brake(db, buses):
+def test_policy_to_bus_warning_then_brake(db, virtual_bus_pair):
     """A warning-only assessment gives REQUEST_MODE WARN and FCW_ACTIVE on the bus; stale input
     takes both back (the request at once, the 100 ms heartbeat at its next frame)."""
-    tx, rx = buses
+    tx, rx = virtual_bus_pair
     clock = Clock(0.0)
     req = BrakeRequester(tx, db=db, clock=clock, scheduling="manual")
     policy = BrakePolicy()

@@ -3,7 +3,6 @@ frame first, and the brake ECU behind its SecOC filter honouring it; bad key fil
 from __future__ import annotations
 
 import time
-import uuid
 
 import can
 import pytest
@@ -31,18 +30,6 @@ def keys(tmp_path):
     return tmp_path / "keys" / "gateway.key", tmp_path / "keys" / "ecu.key"
 
 
-@pytest.fixture
-def bus_pair():
-    ch = f"secoc-gw-{uuid.uuid4().hex[:12]}"
-    a = can.Bus(interface="virtual", channel=ch, preserve_timestamps=True)
-    b = can.Bus(interface="virtual", channel=ch)
-    try:
-        yield a, b
-    finally:
-        a.shutdown()
-        b.shutdown()
-
-
 def full(decel=6.0):
     return BrakeCommand(RequestMode.FULL, decel, 90.0, 0.9, 0.8, BrakeReason.TTC, 0.0)
 
@@ -61,9 +48,9 @@ def assert_paired(db, frames):
     return req
 
 
-def test_manual_requester_with_secoc_brakes_the_ecu(db, keys, tmp_path, bus_pair):
+def test_manual_requester_with_secoc_brakes_the_ecu(db, keys, tmp_path, virtual_bus_pair):
     gw_key, ecu_key = keys
-    gw_bus, ecu_bus = bus_pair
+    gw_bus, ecu_bus = virtual_bus_pair
     cfg = CanConfig(secoc=True, secoc_key_file=str(gw_key),
                     secoc_freshness_file=str(tmp_path / "gw-fv.json"))
     req = BrakeRequester(gw_bus, cfg, db=db, scheduling="manual")
@@ -100,9 +87,9 @@ def test_manual_requester_with_secoc_brakes_the_ecu(db, keys, tmp_path, bus_pair
     assert (tmp_path / "gw-fv.json").exists() and (tmp_path / "ecu-fv.json").exists()
 
 
-def test_periodic_requester_sends_each_authenticator_right_after_its_frame(db, keys, bus_pair):
+def test_periodic_requester_sends_each_authenticator_right_after_its_frame(db, keys, virtual_bus_pair):
     gw_key, _ = keys
-    gw_bus, mon = bus_pair
+    gw_bus, mon = virtual_bus_pair
     req = BrakeRequester(gw_bus, CanConfig(secoc=True, secoc_key_file=str(gw_key)), db=db)
     req.start()
     try:
@@ -126,8 +113,8 @@ def test_periodic_requester_sends_each_authenticator_right_after_its_frame(db, k
     assert rx.counts["forged"] == rx.counts["unpaired"] == 0
 
 
-def test_secoc_off_by_default_sends_no_authenticator(db, bus_pair):
-    gw_bus, mon = bus_pair
+def test_secoc_off_by_default_sends_no_authenticator(db, virtual_bus_pair):
+    gw_bus, mon = virtual_bus_pair
     req = BrakeRequester(gw_bus, CanConfig(), db=db, scheduling="manual")
     req.start(now_s=0.0)
     for k in range(5):
@@ -138,22 +125,22 @@ def test_secoc_off_by_default_sends_no_authenticator(db, bus_pair):
     assert lay.frame_id in ids and not ids & {lay.auth_frame_id, lay.sync_frame_id}
 
 
-def test_world_readable_gateway_key_is_a_one_line_config_error(db, keys, bus_pair):
+def test_world_readable_gateway_key_is_a_one_line_config_error(db, keys, virtual_bus_pair):
     gw_key, _ = keys
     gw_key.chmod(0o644)
     with pytest.raises(ConfigError) as exc:
-        BrakeRequester(bus_pair[0], CanConfig(secoc=True, secoc_key_file=str(gw_key)), db=db,
+        BrakeRequester(virtual_bus_pair[0], CanConfig(secoc=True, secoc_key_file=str(gw_key)), db=db,
                        scheduling="manual")
     assert "accessible by group or others" in str(exc.value) and "\n" not in str(exc.value)
 
 
-def test_gateway_ignores_forged_ecu_status(db, keys, bus_pair):
+def test_gateway_ignores_forged_ecu_status(db, keys, virtual_bus_pair):
     """A forger claims the ECU is ACTIVE and accepting (valid E2E, counter + 1): with SecOC the
     gateway never takes it, the ECU stays lost."""
     from dbc.e2e import protect as e2e_protect
 
     gw_key, _ = keys
-    gw_bus, evil_bus = bus_pair
+    gw_bus, evil_bus = virtual_bus_pair
     req = BrakeRequester(gw_bus, CanConfig(secoc=True, secoc_key_file=str(gw_key)), db=db,
                          scheduling="manual")
     st = db.get_message_by_name("BRAKE_ECU_STATUS")

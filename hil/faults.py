@@ -23,6 +23,16 @@ request; defaults below):
     camera-freeze:AT_S   from AT_S every camera delivers its last image again (frozen driver)
     detector-dropout:AT_S:DURATION_S   the detector returns nothing in [AT_S, AT_S+DURATION_S)
 
+Attacks on the bus (:mod:`hil.attackers`, one attacker node per run; with ``--bench secoc=true``
+every frame it sends must be rejected by the ECU):
+
+    forge-brake[:EVERY]      forged FULL request (valid CRC, counter + 1) after every EVERY-th
+                             genuine request (default 3)                                 @1
+    forge-release            forged NONE request after every genuine PARTIAL/FULL request @brake
+    forge-kickdown[:EVERY]   forged VEHICLE_DYNAMICS kick-down after every EVERY-th (3)   @2
+    replay                   genuine requests recorded before WHEN, sent again           @brake
+    flood[:RATE_HZ]          NONE requests on the request id at RATE_HZ (default 1000)    @0.5
+
 Durations take ``ms`` or ``s`` (bare numbers are seconds); shares take an optional ``%``. An
 empty ``@`` is an error, and so is a time at or after the scenario's ``duration_s``
 (:meth:`FaultPlan.check_schedule`, called by the runner before anything runs); a fault whose time
@@ -47,6 +57,7 @@ import numpy as np
 
 from actuation.command import RequestMode
 from dbc.e2e import protect
+from hil.attackers import ATTACKS
 from vcas.errors import UserError
 
 __all__ = [
@@ -78,6 +89,7 @@ FAULTS: dict[str, tuple[str, str, str]] = {
     "ecu-silent": ("AT_S", "", "the brake ECU stops transmitting at AT_S"),
     "camera-freeze": ("AT_S", "", "every camera repeats its last image from AT_S"),
     "detector-dropout": ("AT_S:DURATION_S", "", "no detections in [AT_S, AT_S+DURATION_S)"),
+    **ATTACKS,  # hil.attackers: forge-brake, forge-release, forge-kickdown, replay, flood
 }
 
 _BUS_FAULTS = ("drop", "drop-burst", "delay", "corrupt-crc", "stuck-counter", "skip-counter")
@@ -92,10 +104,16 @@ class Fault:
     share: float = 0.0  # 0..1 for drop / corrupt-crc
     duration_s: float = 0.0  # drop-burst, delay, detector-dropout
     at_s: float | None = 0.0  # when it starts; None = at the first PARTIAL/FULL request
+    every: int = 0  # forge-brake / forge-kickdown: after every EVERY-th genuine frame (0: default)
+    rate_hz: float = 0.0  # flood (0: default)
 
     @property
     def is_bus_fault(self) -> bool:
         return self.name in _BUS_FAULTS
+
+    @property
+    def is_attack(self) -> bool:
+        return self.name in ATTACKS
 
 
 def _duration(text: str, spec: str, what: str) -> float:
@@ -127,7 +145,7 @@ def parse_fault(spec: str) -> Fault:
     """``"drop-burst:200ms@1.5"`` -> Fault. Raises :class:`FaultError` (one line) on bad input."""
     text = spec.strip()
     body, at_sign, when = text.partition("@")
-    name, _, arg = body.partition(":")
+    name, colon, arg = body.partition(":")
     name = name.strip().lower()
     if name not in FAULTS:
         close = difflib.get_close_matches(name, list(FAULTS), n=1)
@@ -135,9 +153,13 @@ def parse_fault(spec: str) -> Fault:
         raise FaultError(f"--fault {spec}: unknown fault '{name}'{hint}; known: "
                          + ", ".join(f"{k}{':' + v[0] if v[0] else ''}" for k, v in FAULTS.items()))
     syntax, default_when, _ = FAULTS[name]
+    optional = syntax.startswith("[")
     if not syntax and arg:
         raise FaultError(f"--fault {spec}: {name} takes no argument")
-    if syntax and not arg:
+    if optional and colon and not arg.strip():
+        raise FaultError(f"--fault {spec}: empty argument; give {name}:{syntax[1:-1]} or "
+                         f"leave the : out")
+    if syntax and not optional and not arg:
         raise FaultError(f"--fault {spec}: {name} needs an argument: {name}:{syntax}")
     if at_sign and not default_when:
         raise FaultError(f"--fault {spec}: {name} takes no @WHEN (its argument says when)")
@@ -148,8 +170,20 @@ def parse_fault(spec: str) -> Fault:
     at_s: float | None = 0.0
     if when:
         at_s = None if when == "brake" else _seconds(when, spec, "@WHEN")
-    share = duration = 0.0
-    if name in ("drop", "corrupt-crc"):
+    share = duration = rate = 0.0
+    every = 0
+    if name in ("forge-brake", "forge-kickdown") and arg:
+        if not re.fullmatch(r"\s*[0-9]+\s*", arg) or not 1 <= int(arg) <= 1000:
+            raise FaultError(f"--fault {spec}: EVERY must be a whole number 1..1000, got '{arg}'")
+        every = int(arg)
+    elif name == "flood" and arg:
+        try:
+            rate = float(arg)
+        except ValueError:
+            rate = math.nan
+        if not 1.0 <= rate <= 100_000.0:
+            raise FaultError(f"--fault {spec}: RATE_HZ must lie in 1..100000, got '{arg}'")
+    elif name in ("drop", "corrupt-crc"):
         share = _share(arg, spec)
     elif name in ("drop-burst", "delay"):
         duration = _duration(arg, spec, "DURATION")
@@ -166,7 +200,7 @@ def parse_fault(spec: str) -> Fault:
         duration = _seconds(dur, spec, "DURATION_S")
         if duration <= 0:
             raise FaultError(f"--fault {spec}: DURATION_S must be > 0")
-    return Fault(name, text, share, duration, at_s)
+    return Fault(name, text, share, duration, at_s, every, rate)
 
 
 @dataclass(frozen=True, slots=True)
@@ -186,6 +220,14 @@ class FaultPlan:
         return tuple(f for f in self.faults if f.is_bus_fault)
 
     @property
+    def attack(self) -> Fault | None:
+        """The run's attack (:mod:`hil.attackers`), if any (one per run)."""
+        for f in self.faults:
+            if f.is_attack:
+                return f
+        return None
+
+    @property
     def specs(self) -> list[str]:
         return [f.spec for f in self.faults]
 
@@ -202,10 +244,10 @@ class FaultPlan:
     def not_fired(self, t_end_s: float, armed: dict[str, float | None]) -> list[str]:
         """Specs of the faults that never acted in a run that ended at ``t_end_s``: a start time
         the run did not reach, or ``@brake`` without a brake request (``armed``: name -> start
-        time of the bus faults, None when never armed)."""
+        time of the bus faults and the attack, None when never armed)."""
         out = []
         for f in self.faults:
-            start = armed.get(f.name, f.at_s) if f.is_bus_fault else f.at_s
+            start = armed.get(f.name, f.at_s) if f.is_bus_fault or f.is_attack else f.at_s
             if start is None or start > t_end_s + 1e-9:
                 out.append(f.spec)
         return out
@@ -221,6 +263,9 @@ def parse_faults(specs) -> FaultPlan:
     dup = [n for n, c in Counter(names).items() if c > 1]
     if dup:
         raise FaultError(f"--fault {dup[0]} given twice")
+    attacks = [f.spec for f in faults if f.is_attack]
+    if len(attacks) > 1:
+        raise FaultError(f"--fault {attacks[1]}: one attack per run (already {attacks[0]})")
     return FaultPlan(faults)
 
 

@@ -47,18 +47,21 @@ RATES: tuple[Rate, ...] = (
          "BRAKE_ECU_STATUS (in Supervisor.tick)", "VCAS_BRAKE_REQUEST, VCAS_HEARTBEAT (10 ms)"),
     Rate("second-sender", 4, "event: 10 ms from the fault's time + 5 ms", "",
          "--fault second-sender", "VCAS_BRAKE_REQUEST (NONE, its own counter)"),
-    Rate("delay-line", 5, "event: when a held gateway frame is due", "",
+    Rate("attacker", 5, "event: any frame sent in this instant (flood: also bench.step_s)", "",
+         "--fault forge-*/replay/flood: every frame", "forged / replayed VCAS_BRAKE_REQUEST, "
+         "VEHICLE_DYNAMICS (and forged authenticators with SecOC)"),
+    Rate("delay-line", 6, "event: when a held gateway frame is due", "",
          "--fault delay", "the gateway's held frames"),
-    Rate("ecu", 6, "bench.ecu_tick_s", "bench.ecu_phase_s",
+    Rate("ecu", 7, "bench.ecu_tick_s", "bench.ecu_phase_s",
          "VCAS_BRAKE_REQUEST, VEHICLE_DYNAMICS", "BRAKE_ECU_STATUS"),
-    Rate("vehicle", 7, "dbc:VEHICLE_DYNAMICS", "",
+    Rate("vehicle", 8, "dbc:VEHICLE_DYNAMICS", "",
          "world: ego speed and acceleration", "VEHICLE_DYNAMICS"),
-    Rate("bus-read", 8, "event: any frame sent in this instant (socketcan: also bench.socketcan_poll_s)",
+    Rate("bus-read", 9, "event: any frame sent in this instant (socketcan: also bench.socketcan_poll_s)",
          "", "BRAKE_ECU_STATUS (vehicle: ACTUAL_DECEL), every frame (recorder)",
          "ego deceleration; trace file, E2E check, timeline events"),
-    Rate("sampler", 9, "bench.sample_period_s", "",
+    Rate("sampler", 10, "bench.sample_period_s", "",
          "world, risk, bus events", "report.png series"),
-    Rate("world", 10, "bench.step_s", "",
+    Rate("world", 11, "bench.step_s", "",
          "ego deceleration (bus-read)", "ego and target motion, contact; the run's end"),
 )
 
@@ -278,6 +281,24 @@ class SecondSender(_Node):
         sent = self.rogue.tick(t)
         self.sched.at(self, self.sched.due_tick(self.rogue.next_s, tick + 1))
         return sent
+
+
+class AttackerNode(_Node):
+    """The attack faults' node (:class:`hil.attackers.Attacker`): woken by every instant with a
+    frame on the bus, so it answers a genuine frame before the ECU's next cycle; a flood also
+    fires on every step from its start."""
+
+    name = "attacker"
+
+    def __init__(self, sched, attacker) -> None:
+        super().__init__()
+        self.sched, self.attacker = sched, attacker
+        sched.on_activity(self)
+        if attacker.kind == "flood":
+            sched.every(self, 1, 0, start=sched.due_tick(attacker.start_s or 0.0))
+
+    def fire(self, tick, t):
+        return self.attacker.fire(t)
 
 
 class DelayLine(_Node):

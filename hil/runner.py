@@ -58,9 +58,11 @@ from pathlib import Path
 import numpy as np
 
 from dbc import load_database
+from dbc.secoc_link import KINDS
 from hil import nodes as N
 from hil.bus import BenchError, BusSpec, open_bench_bus, parse_bus
 from hil.clock import Pacer, Scheduler, SimClock
+from hil.attackers import Attacker
 from hil.faults import FaultPlan, RogueSender, TapBus
 from hil.report import build_report, write_plot
 from hil.scenarios import Scenario
@@ -110,6 +112,9 @@ class BenchConfig:
     realtime_max_lag_s: float = 0.004  # paced runs: fall at most this far behind, then slip
     realtime_sleep_min_s: float = 0.001  # paced runs: sleep only when this far ahead (syscalls)
     socketcan_poll_s: float = 0.002  # socketcan: vehicle and recorder read their sockets this often
+    # SecOC on the brake bus (hil.secoc_bench): the gateway, the ECU and the vehicle authenticate
+    # their protected frames with the bench's TEST-ONLY key; files in OUT/secoc/
+    secoc: bool = False
     sensor: SensorConfig = field(default_factory=SensorConfig)
 
     def __post_init__(self) -> None:
@@ -173,6 +178,7 @@ def run(opts: RunOptions) -> dict:
                                     (bench.sensor.tile_width_px, bench.sensor.tile_height_px))
         b.gateway = b.every(N.Gateway(b.supervisor))
         b.rogue = N.SecondSender(sched, b.rogue_sender) if b.rogue_sender is not None else None
+        b.attack = N.AttackerNode(sched, b.attacker) if b.attacker is not None else None
         b.delay = N.DelayLine(sched, b.gw_bus) if b.delayed else None
         b.ecu = b.every(N.EcuTask(b.ecu_node)) if b.ecu_node is not None else None
         b.dynamics = b.every(N.Vehicle(b.vehicle, b.world, opts.scenario.accel_pedal_pct))
@@ -266,6 +272,10 @@ class _Bench:
         self.supervisor = None
         self.ecu_node = None
         self.rogue_sender = None
+        self.attacker: Attacker | None = None
+        self.secoc = None  # hil.secoc_bench.BenchSecOC with --bench secoc=true
+        self._fvms: list = []  # the nodes' freshness managers, closed at the end
+        self.ecu_secoc = None
         self.closed = False
         self._rates = None
 
@@ -288,6 +298,13 @@ class _Bench:
         self.pacer = Pacer(bench.realtime_max_lag_s, bench.realtime_sleep_min_s) \
             if self.realtime else None
         self.sched = Scheduler(bench.step_s, self.clock, self.pacer)
+        if bench.secoc:
+            if not self.bus.in_process_ecu:
+                raise UserError("--bench secoc=true: the bench's SecOC runs with the in-process "
+                                "ECU only (virtual bus); on socketcan run `vcas ecu --secoc-key`")
+            from hil.secoc_bench import provision
+
+            self.secoc = provision(self.out)
         self._build_recorder()
         self._build_taps()
         self._build_gateway()
@@ -306,7 +323,9 @@ class _Bench:
         self.delayed = any(f.name == "delay" for f in bus_faults)
         # on socketcan each node receives only what it reads (kernel filters, fewer system
         # calls): the gateway and the vehicle the ECU status, the ECU requests and dynamics
-        self.gw_bus = bus.adopt(TapBus(bus.open(["BRAKE_ECU_STATUS"]), "gateway", clock=clock,
+        status = ["BRAKE_ECU_STATUS"] + (["BRAKE_ECU_STATUS_AUTH", "BRAKE_ECU_STATUS_SYNC"]
+                                         if self.secoc is not None else [])
+        self.gw_bus = bus.adopt(TapBus(bus.open(status), "gateway", clock=clock,
                                        db=db, faults=bus_faults, seed=self.bench.sensor.seed + 17))
         self.veh_bus = bus.adopt(TapBus(bus.open(["BRAKE_ECU_STATUS"]), "vehicle", clock=clock))
         self.taps = {"gateway": self.gw_bus, "vehicle": self.veh_bus}
@@ -315,6 +334,11 @@ class _Bench:
             rogue_bus = bus.adopt(TapBus(bus.open([]), "second-sender", clock=clock))
             self.taps["second-sender"] = rogue_bus
             self.rogue_sender = RogueSender(rogue_bus, db, ss.at_s)
+        attack = opts.faults.attack
+        if attack is not None:
+            att_bus = bus.adopt(TapBus(bus.open(None), "attacker", clock=clock))
+            self.taps["attacker"] = att_bus
+            self.attacker = Attacker(att_bus, db, attack, seed=self.bench.sensor.seed + 29)
         if bus.in_process_ecu:
             from firmware_sim import BrakeEcu
             from firmware_sim.node import EcuNode
@@ -322,7 +346,15 @@ class _Bench:
             ecu_bus = bus.adopt(TapBus(bus.open(["VCAS_BRAKE_REQUEST", "VEHICLE_DYNAMICS"]),
                                        "ecu", clock=clock))
             self.taps["ecu"] = ecu_bus
-            self.ecu_node = EcuNode(ecu_bus, BrakeEcu(db), clock=clock)
+            rx = tx = None
+            if self.secoc is not None:
+                from firmware_sim.secoc_tx import ecu_secoc
+
+                rx, tx = ecu_secoc(db, self.secoc.key_file, self.secoc.freshness["ecu"])
+                self._fvms.append(rx.receiver.fvm)
+                self.ecu_secoc = rx
+            self.ecu_node = EcuNode(ecu_bus, BrakeEcu(db), clock=clock, rx_filter=rx,
+                                    tx_filter=tx)
 
     def _build_gateway(self) -> None:
         """The real gateway code: policy, PWM (simulated pin), CAN requester, supervisor."""
@@ -335,8 +367,14 @@ class _Bench:
         sup_cfg = app.supervisor
         if "frame_rate_hz" not in app.raw("supervisor"):
             sup_cfg = replace(sup_cfg, frame_rate_hz=self.bench.sensor.fps_hz)
-        self.requester = BrakeRequester(self.gw_bus, app.can, db=self.db, clock=clock,
+        can_cfg = app.can
+        if self.secoc is not None:
+            can_cfg = replace(can_cfg, secoc=True, secoc_key_file=str(self.secoc.key_file),
+                              secoc_freshness_file=str(self.secoc.freshness["gateway"]))
+        self.requester = BrakeRequester(self.gw_bus, can_cfg, db=self.db, clock=clock,
                                         scheduling="manual")
+        if self.secoc is not None:
+            self._fvms.append(self.requester._request.secoc.tx.fvm)  # noqa: SLF001
         self.pwm = SimulatedPwm(clock)
         self.supervisor = Supervisor(BrakePolicy(app.policy), self.pwm, self.requester, sup_cfg,
                                      clock)
@@ -353,7 +391,18 @@ class _Bench:
         self.backend = PerceptionBackend.from_config(app, s.fps_hz, scorer=self.opts.scorer)
         self.world = World(self.opts.scenario)
         self.end = _End(self.opts.scenario, self.bench, self.world)
-        self.vehicle = VehicleNode(self.veh_bus, self.db, hold_s=self.bench.vehicle_hold_s)
+        veh_secoc = None
+        if self.secoc is not None:
+            from dbc.freshness import FreshnessManager
+            from dbc.secoc import load_key_file
+            from dbc.secoc_link import SecOCTransmitter
+
+            fvm = FreshnessManager(self.secoc.freshness["vehicle"])
+            self._fvms.append(fvm)
+            veh_secoc = SecOCTransmitter(self.db, load_key_file(self.secoc.key_file), fvm,
+                                         ["VEHICLE_DYNAMICS"])
+        self.vehicle = VehicleNode(self.veh_bus, self.db, hold_s=self.bench.vehicle_hold_s,
+                                   secoc=veh_secoc)
         ev, rec = self.events, self.recorder
         rec.on_request = lambda t, sig: ev.on_request(t, sig, self.world)
         rec.on_status = ev.on_status
@@ -399,7 +448,8 @@ class _Bench:
         tail_s. So no stream of the trace ends early."""
         sched, t_end, dt = self.sched, self.t_end, self.bench.step_s
         sched.rebase(k_end, t_end)
-        for node in (self.faults, self.camera, self.perception, self.gateway, self.rogue):
+        for node in (self.faults, self.camera, self.perception, self.gateway, self.rogue,
+                     self.attack):
             if node is not None:
                 sched.stop(node)
         if self.pacer is not None:
@@ -438,11 +488,27 @@ class _Bench:
             wall_s=time.perf_counter() - wall0, loop_wall_s=self.loop_wall_s,
             loop_cpu_s=self.loop_cpu_s, channel=self.bus.channel, sent=sent,
             camera=self.camera, decided=self.end.is_decided())
+        armed = self.gw_bus.armed()
+        if self.attacker is not None:
+            armed[self.attacker.fault.name] = self.attacker.start_s
+            report["attack"] = self.attacker.stats()
+        if self.secoc is not None or self.attacker is not None:
+            report["secoc"] = self.secoc_report()
         # a timed fault the run never reached, or @brake without a brake request
-        report["faults_not_fired"] = opts.faults.not_fired(self.t_end, self.gw_bus.armed())
+        report["faults_not_fired"] = opts.faults.not_fired(self.t_end, armed)
         report["realtime_slip_s"] = round(self.pacer.slipped_s, 4) if self.realtime else None
         report["detector"] = self.camera.detector_name
         return report
+
+    def secoc_report(self) -> dict:
+        """SecOC's verdicts: the ECU's per kind (forged, replayed, ...), the gateway's on the
+        ECU status; ``enabled: false`` when the run had no SecOC."""
+        if self.secoc is None:
+            return {"enabled": False}
+        ecu = self.ecu_secoc.counts
+        return {"enabled": True, "key_file": str(self.secoc.key_file),
+                "ecu": ecu, "ecu_rejected": sum(ecu[k] for k in KINDS),
+                "gateway_status": self.requester.stats.get("status_secoc")}
 
     def close(self) -> None:
         """Fail safe and flush, whatever happened: the gateway's final NONE, the trace closed,
@@ -466,6 +532,11 @@ class _Bench:
                 self.recorder.close()
             if self.bus is not None:
                 self.bus.close()
+            for fvm in self._fvms:  # the freshness stores' last reservations on disk
+                try:
+                    fvm.close()
+                except Exception:  # noqa: BLE001 - one store must not keep the others open
+                    log.warning("closing a SecOC freshness store failed", exc_info=True)
         finally:
             if main:
                 signal.signal(signal.SIGINT, old)

@@ -236,8 +236,11 @@ class VehicleNode:
     ``hold_s`` the plant assumes the brake released (the worst case for avoidance).
     """
 
-    def __init__(self, bus: can.BusABC, db, *, hold_s: float = 0.1) -> None:
+    def __init__(self, bus: can.BusABC, db, *, hold_s: float = 0.1, secoc=None) -> None:
         self.bus = bus
+        # dbc.secoc_link.SecOCTransmitter (--bench secoc=true): each VEHICLE_DYNAMICS frame is
+        # followed by its authenticator (and the sync pair at start and every second)
+        self.secoc = secoc
         self.db = db
         self._dyn = db.get_message_by_name("VEHICLE_DYNAMICS")
         self._status = db.get_message_by_name("BRAKE_ECU_STATUS")
@@ -273,7 +276,12 @@ class VehicleNode:
         self._counter = (self._counter + 1) % 16
         msg = can.Message(arbitration_id=self._dyn.frame_id, data=data, is_extended_id=False,
                           timestamp=now_s)
-        self.bus.send(msg)
+        if self.secoc is None:
+            self.bus.send(msg)
+        else:
+            for fid, payload in self.secoc.frames(self._dyn.name, data, now_s):
+                self.bus.send(msg if fid == msg.arbitration_id else can.Message(
+                    arbitration_id=fid, data=payload, is_extended_id=False, timestamp=now_s))
         self.sent += 1
         return msg
 

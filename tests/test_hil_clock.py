@@ -126,4 +126,4 @@ def test_the_rates_table_is_the_bench_order_and_its_periods():
                and c is not N._Node]
     assert {c.name for c in classes} == {r.node for r in N.RATES} - {"world"}
     table = N.node_table()
-    assert table.count("\n") == len(N.RATES) + 1 and "| 6 | ecu | 10 ms" in table
+    assert table.count("\n") == len(N.RATES) + 1 and "| 7 | ecu | 10 ms" in table

@@ -82,7 +82,6 @@ class Attacker:
         self._flood_counter = 8
         self._flood_owed = 0.0
         self._flood_last_s: float | None = None
-        self.brake_seen_s: float | None = None
 
     # -- the node ------------------------------------------------------------------------------
     def active(self, now_s: float) -> bool:
@@ -180,10 +179,10 @@ class Attacker:
         n, self._flood_owed = int(self._flood_owed), self._flood_owed - int(self._flood_owed)
         msg = self._msg[_REQ]
         out: list[tuple[int, bytes]] = []
+        payload = msg.encode({"CRC": 0, "COUNTER": 0, "REQUEST_MODE": "NONE", "TARGET_DECEL": 0.0,
+                              "CONFIDENCE": 0.0, "PWM_DUTY": 0.0, "TTC": "NONE",
+                              "REASON": "NONE"}, strict=False)
         for _ in range(n):
-            payload = msg.encode({"CRC": 0, "COUNTER": 0, "REQUEST_MODE": 0, "TARGET_DECEL": 0.0,
-                                  "CONFIDENCE": 0.0, "PWM_DUTY": 0.0, "TTC": 255, "REASON": 0},
-                                 strict=False)
             out.append((msg.frame_id, protect(msg, payload, self._flood_counter)))
             self._flood_counter = (self._flood_counter + 1) % 16
             out += self._auth(_REQ)

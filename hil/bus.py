@@ -189,6 +189,12 @@ class VirtualBench(BenchBus):
         # every end receives every frame, stamped by its sender (simulated time)
         return self.adopt(SimBus(self._members, self.channel))
 
+    def open_sender(self, sender: str) -> can.BusABC:
+        """An end whose frames the others receive with ``channel`` ``CHANNEL/sender`` (the
+        recorder writes the trace's own channel name over it), so the bench can tell that
+        sender's frames from the gateway's (the attack faults)."""
+        return self.adopt(SimBus(self._members, f"{self.channel}/{sender}"))
+
 
 class SocketcanBench(BenchBus):
     """A SocketCAN interface; the brake ECU is a ``vcas ecu`` process on the wall clock."""

@@ -336,7 +336,12 @@ class _Bench:
             self.rogue_sender = RogueSender(rogue_bus, db, ss.at_s)
         attack = opts.faults.attack
         if attack is not None:
-            att_bus = bus.adopt(TapBus(bus.open(None), "attacker", clock=clock))
+            if not hasattr(bus, "open_sender"):
+                raise UserError(f"--fault {attack.spec}: the attack faults run on the virtual bus "
+                                f"only (the report must tell the attacker's frames from the "
+                                f"gateway's)")
+            att_bus = bus.adopt(TapBus(bus.open_sender("attacker"), "attacker", clock=clock))
+            self.recorder.exclude_channel = f"{bus.channel}/attacker"
             self.taps["attacker"] = att_bus
             self.attacker = Attacker(att_bus, db, attack, seed=self.bench.sensor.seed + 29)
         if bus.in_process_ecu:
@@ -492,6 +497,12 @@ class _Bench:
         if self.attacker is not None:
             armed[self.attacker.fault.name] = self.attacker.start_s
             report["attack"] = self.attacker.stats()
+            # what the attack did to the car: braked it where nothing should (a false brake), or
+            # left it to collide where AEB must intervene (a lost AEB intervention)
+            scn = opts.scenario
+            report["attack"]["false_brake"] = (not scn.expect_brake
+                                               and report["max_actual_decel_mps2"] > 0.5)
+            report["attack"]["aeb_lost"] = bool(scn.expect_brake and report["collision"])
         if self.secoc is not None or self.attacker is not None:
             report["secoc"] = self.secoc_report()
         # a timed fault the run never reached, or @brake without a brake request

@@ -165,6 +165,11 @@ class Recorder:
         self.on_request = None  # callback(t_s, decoded signals) for CRC-valid requests
         self.on_status = None
         self.on_heartbeat = None
+        # frames received with this channel (hil.bus.VirtualBench.open_sender: the attacker's)
+        # are recorded and E2E-checked like every frame, but not given to the callbacks: the
+        # report's requests are the gateway's
+        self.exclude_channel: str | None = None
+        self.excluded = 0
         self.closed = False
         self._decoded: dict = {}
 
@@ -175,6 +180,7 @@ class Recorder:
             if msg is None:
                 return n
             n += 1
+            foreign = self.exclude_channel is not None and msg.channel == self.exclude_channel
             if self._timestamp is not None:
                 msg.timestamp = self._timestamp(msg, now_s)
             if self._channel is not None:
@@ -185,6 +191,9 @@ class Recorder:
             self.counts[msg.arbitration_id] += 1
             if not self.e2e.feed(msg):
                 continue  # only frames whose CRC checks are decoded for the timeline
+            if foreign:
+                self.excluded += 1
+                continue
             aid = msg.arbitration_id
             for m, cb in ((self._req, self.on_request), (self._st, self.on_status),
                           (self._hb, self.on_heartbeat)):

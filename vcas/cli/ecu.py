@@ -1,6 +1,7 @@
 """``vcas ecu``: run the simulated brake ECU as a node on a CAN bus until stopped.
 
     vcas ecu -i socketcan -c vcan0 [-b BITRATE] [--config FILE] [--duration-s S] [--verbose]
+             [--secoc-key ecu.key --freshness-file FILE]
 
 ``--config`` reads the bus from the ``[can]`` section of the gateway's TOML file (interface,
 channel, bitrate_bps), so bench and gateway share one file; ``-i/-c/-b`` win over it.
@@ -10,6 +11,12 @@ and runs its 10 ms loop in the main thread. SIGTERM and SIGINT stop it cleanly: 
 one summary line is printed and the bus is shut down, exit status 0. A bus that cannot be
 opened is one error line and a non-zero exit (``BusOpenError`` through the CLI main); a bus that
 disappears while running is one error line and exit status 1.
+
+``--secoc-key`` (an ``ecu.key`` of ``vcas keys new``) puts SecOC in front of the core and behind
+it (:func:`firmware_sim.secoc_tx.ecu_secoc`): only authenticated requests and dynamics reach the
+core, every status frame is followed by its authenticator. ``--freshness-file`` is the ECU's
+freshness store and is required with it (a floor kept only in memory would accept a recorded
+frame again after a restart). A bad key or store is one error line, exit status 2.
 """
 from __future__ import annotations
 
@@ -45,6 +52,13 @@ def add_subparser(subparsers) -> argparse.ArgumentParser:
                    help="stop after S seconds (default: run until SIGTERM/SIGINT)")
     p.add_argument("-v", "--verbose", action="store_true",
                    help="print every ECU state change")
+    p.add_argument("--secoc-key", metavar="FILE", default=None,
+                   help="SecOC: the ECU's key file (ecu.key of `vcas keys new`, mode 0600); only "
+                        "authenticated VCAS_BRAKE_REQUEST / VEHICLE_DYNAMICS frames are used, "
+                        "BRAKE_ECU_STATUS is sent with its authenticator")
+    p.add_argument("--freshness-file", metavar="FILE", default=None,
+                   help="SecOC: the ECU's freshness store (JSON, written ahead; required with "
+                        "--secoc-key so no frame is accepted twice across restarts)")
     p.set_defaults(func=handler)
     return p
 
@@ -119,6 +133,21 @@ def handler(args: argparse.Namespace) -> int:
         ecu = BrakeEcu()  # the DBC contract is checked before the bus is touched
     except ContractError as exc:
         raise UserError(str(exc)) from None
+    rx_filter = tx_filter = None
+    if args.freshness_file is not None and args.secoc_key is None:
+        raise UserError("--freshness-file needs --secoc-key (SecOC is off without a key)")
+    if args.secoc_key is not None:
+        if args.freshness_file is None:
+            raise UserError("--secoc-key needs --freshness-file: the ECU's freshness floor must "
+                            "survive a restart, or a recorded frame is accepted again after it")
+        from dbc.freshness import FreshnessError
+        from dbc.secoc import KeyFileError
+        from firmware_sim.secoc_tx import ecu_secoc
+
+        try:
+            rx_filter, tx_filter = ecu_secoc(ecu.db, args.secoc_key, args.freshness_file)
+        except (KeyFileError, FreshnessError) as exc:
+            raise UserError(str(exc).splitlines()[0]) from None
     can_config = None
     if args.config is not None:
         from vcas.config import load_app_config
@@ -132,7 +161,7 @@ def handler(args: argparse.Namespace) -> int:
         if threading.current_thread() is threading.main_thread():
             for sig in (signal.SIGTERM, signal.SIGINT):
                 previous[sig] = signal.signal(sig, lambda signum, frame: stop.set())
-        node = EcuNode(bus, ecu)
+        node = EcuNode(bus, ecu, rx_filter=rx_filter, tx_filter=tx_filter)
         req = ecu.db.get_message_by_name("VCAS_BRAKE_REQUEST")
         dyn = ecu.db.get_message_by_name("VEHICLE_DYNAMICS")
         status = ecu.db.get_message_by_name("BRAKE_ECU_STATUS")
@@ -140,6 +169,11 @@ def handler(args: argparse.Namespace) -> int:
               f"{req.name} 0x{req.frame_id:03X} and {dyn.name} 0x{dyn.frame_id:03X}, sending "
               f"{status.name} 0x{status.frame_id:03X} every {status.cycle_time} ms"
               + (f" for {duration:g} s" if duration else " until SIGTERM/SIGINT"), flush=True)
+        if rx_filter is not None:
+            ring = rx_filter.receiver.keys
+            print(f"{PROG}: SecOC on: key id {ring.current.key_id} from {args.secoc_key}, "
+                  f"freshness store {args.freshness_file}; unauthenticated frames are dropped "
+                  f"and counted", flush=True)
         t0 = time.monotonic()
         node.run(stop, duration_s=duration)
         c = ecu.counters
@@ -148,6 +182,11 @@ def handler(args: argparse.Namespace) -> int:
         print(f"{PROG}: stopped after {time.monotonic() - t0:.1f} s in state {ecu.state}: "
               f"{node.stats['tx_frames']} status frames sent, {c['ACCEPTED']} requests honoured, "
               f"rejected {rejects or 'none'}", flush=True)
+        if rx_filter is not None:
+            sc = rx_filter.counts
+            bad = {k: v for k, v in sc.items() if v and k not in ("accepted", "synced")}
+            print(f"{PROG}: SecOC: {sc['accepted']} frames authenticated, {sc['synced']} syncs, "
+                  f"rejected {bad or 'none'}", flush=True)
         if node.bus_lost is not None:
             print(f"{PROG}: error: CAN bus lost ({node.bus_lost})", file=sys.stderr, flush=True)
             return 1
@@ -157,3 +196,5 @@ def handler(args: argparse.Namespace) -> int:
             signal.signal(sig, old)
         undo_logging()
         bus.shutdown()
+        if rx_filter is not None:
+            rx_filter.receiver.fvm.close()  # the store's last reservation on disk

@@ -61,6 +61,9 @@ def add_subparser(subparsers) -> None:
     ins.add_argument("--strict", action="store_true", help="exit 1 when any violation was found")
     ins.add_argument("--strict-unknown", action="store_true",
                      help="count frames with ids no DBC defines as violations (implies --strict)")
+    ins.add_argument("--key", metavar="FILE", default=None,
+                     help="SecOC key file (vcas keys new; mode 0600): verify every authenticator "
+                          "(MAC) and freshness value; each failure is a violation")
     ins.add_argument("--gap-cycles", type=float, default=3.0, metavar="N",
                      help="an interval longer than N cycle times is a gap (default 3)")
     bitrate_arg(ins)
@@ -173,8 +176,13 @@ def _inspect(args) -> int:
                                bitrates=tuple(args.bitrate))
     except ValueError as exc:
         raise UserError(f"--gap-cycles: {exc}") from None
+    from vcas.tracetool.secoc import SecOCTraceError
+
     dbcs = load_dbcs(args.dbc)
-    report = inspect_trace(args.file, dbcs, config)
+    try:
+        report = inspect_trace(args.file, dbcs, config, key_file=args.key)
+    except SecOCTraceError as exc:
+        raise UserError(str(exc)) from None
     try:
         if args.json:
             print(json.dumps(report.to_dict(), indent=2))

@@ -71,6 +71,8 @@ distinct payload.
 """
 from __future__ import annotations
 
+import dataclasses
+
 import math
 import os
 from dataclasses import dataclass, field
@@ -567,6 +569,7 @@ class TraceReport:
     warnings: tuple[str, ...] = ()
     config: dict = field(default_factory=dict)
     bus_load: tuple[dict, ...] = ()
+    secoc: dict | None = None  # --key: vcas.tracetool.secoc.SecOCVerifier.result()
 
     @property
     def violation_count(self) -> int:
@@ -604,6 +607,7 @@ class TraceReport:
             "violations": dict(self.violations),
             "violation_count": self.violation_count,
             "warnings": list(self.warnings),
+            **({"secoc": self.secoc} if self.secoc is not None else {}),
         }
 
 
@@ -853,11 +857,39 @@ class Inspector:
         return tuple(sorted(out, key=lambda d: (d["extended"], d["id"])))
 
 
+class _Tee:
+    """A reader whose frames also go to ``sink`` (one pass: stdin cannot be read twice)."""
+
+    def __init__(self, reader, sink) -> None:
+        self._reader, self._sink = reader, sink
+
+    def __iter__(self):
+        feed = self._sink
+        for fr in self._reader:
+            feed(fr)
+            yield fr
+
+    def __getattr__(self, name):
+        return getattr(self._reader, name)
+
+
 def inspect_trace(path: str | os.PathLike, dbcs: DbcSet | None = None,
-                  config: InspectConfig = InspectConfig()) -> TraceReport:
-    """Inspect one log (any supported format) against the DBCs (default: ours)."""
+                  config: InspectConfig = InspectConfig(), key_file=None) -> TraceReport:
+    """Inspect one log (any supported format) against the DBCs (default: ours). ``key_file``
+    (``--key``): also verify every SecOC authenticator and freshness value
+    (:mod:`vcas.tracetool.secoc`); each failure is a ``secoc`` violation."""
     dbcs = dbcs if dbcs is not None else load_dbcs()
+    verifier = None
+    if key_file is not None:
+        from vcas.tracetool.secoc import SecOCVerifier
+
+        verifier = SecOCVerifier(dbcs, key_file)  # a bad key is refused before the trace is read
     reader = open_trace(path)
     ins = Inspector(dbcs, config)
-    ins.run(reader)
-    return ins.report(reader)
+    ins.run(_Tee(reader, verifier.feed) if verifier is not None else reader)
+    report = ins.report(reader)
+    if verifier is None:
+        return report
+    sec = verifier.result()
+    return dataclasses.replace(report, secoc=sec,
+                               violations={**report.violations, "secoc": sec["failures"]})

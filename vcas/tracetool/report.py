@@ -140,6 +140,10 @@ def _bar(mean_pct: float, peak_pct: float | None, width: int = 50) -> str:
     return "#" * n + "+" * (k - n) + " " * (width - k)
 
 
+#: SecOC failures listed in the text report (the JSON lists up to 200)
+TEXT_SECOC_LISTED = 20
+
+
 def format_report(report: TraceReport) -> str:
     r = report
     out: list[str] = []
@@ -256,6 +260,21 @@ def format_report(report: TraceReport) -> str:
         if dropped:
             out.append(f"  (not listed beyond the cap: {dropped})")
 
+    sec = r.secoc
+    if sec is not None:
+        out.append("")
+        out.append(f"SecOC (key id {sec['key_id']}): {sec['frames']} frames of "
+                   f"{', '.join(sec['messages'])} and their authenticators; "
+                   f"{sec['authenticated']} authenticated, {sec['synced']} syncs, "
+                   f"{sec['unverified']} unverified before the first sync, "
+                   f"{sec['failures']} failures")
+        shown = sec["listed"][:TEXT_SECOC_LISTED]
+        for f in shown:
+            details.append(f"  {f['id_hex']} {f['name']} at {f['t_s']:.6f} s: secoc {f['kind']}: "
+                           f"{f['why']}")
+        if sec["failures"] > len(shown):
+            details.append(f"  ... {sec['failures'] - len(shown)} more SecOC failures (--json "
+                           f"lists {len(sec['listed'])})")
     for w in r.warnings:
         out.append(f"warning: {w}")
     out.append("")

@@ -16,6 +16,8 @@ _int = {"type": "integer", "minimum": 0}
 _num_or_null = {"type": ["number", "null"]}
 _str_or_null = {"type": ["string", "null"]}
 _line = {"type": ["integer", "null"], "minimum": 0}
+_SECOC_KINDS = ("forged", "replayed", "stale", "wrong_key", "unpaired", "out_of_window",
+                "malformed")
 
 
 def _obj(props: dict, required: list | None = None) -> dict:
@@ -140,11 +142,22 @@ INSPECT_SCHEMA: dict = {
         "violations": _obj({k: _int for k in ("cycle", "gaps", "e2e_crc", "e2e_repeated",
                                               "e2e_wrong_sequence", "dlc",
                                               "missing_messages", "corrupt_lines",
-                                              "unknown_ids")}),
+                                              "unknown_ids", "secoc")},
+                           ["cycle", "gaps", "e2e_crc", "e2e_repeated", "e2e_wrong_sequence",
+                            "dlc", "missing_messages", "corrupt_lines", "unknown_ids"]),
         "violation_count": _int,
         "warnings": {"type": "array", "items": {"type": "string"}},
+        # --key only: every SecOC authenticator and freshness value verified
+        "secoc": _obj({
+            "key_id": _int, "messages": {"type": "array", "items": {"type": "string"}},
+            "frames": _int, "authenticated": _int, "synced": _int, "unverified": _int,
+            "failures": _int, "by_kind": _obj({k: _int for k in _SECOC_KINDS}),
+            "listed": {"type": "array", "items": _obj({
+                "id_hex": {"type": "string"}, "name": {"type": "string"}, "t_s": _num,
+                "kind": {"enum": list(_SECOC_KINDS)}, "why": {"type": "string"}})}}),
     }),
 }
+INSPECT_SCHEMA["required"].remove("secoc")  # present only with --key
 
 if __name__ == "__main__":  # pragma: no cover
     print(json.dumps(INSPECT_SCHEMA, indent=2))

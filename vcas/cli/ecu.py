@@ -53,7 +53,7 @@ def add_subparser(subparsers) -> argparse.ArgumentParser:
     p.add_argument("-v", "--verbose", action="store_true",
                    help="print every ECU state change")
     p.add_argument("--secoc-key", metavar="FILE", default=None,
-                   help="SecOC: the ECU's key file (ecu.key of `vcas keys new`, mode 0600); only "
+                   help="SecOC: the ECU's key file (ecu.key of 'vcas keys new', mode 0600); only "
                         "authenticated VCAS_BRAKE_REQUEST / VEHICLE_DYNAMICS frames are used, "
                         "BRAKE_ECU_STATUS is sent with its authenticator")
     p.add_argument("--freshness-file", metavar="FILE", default=None,

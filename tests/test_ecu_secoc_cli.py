@@ -51,10 +51,18 @@ def test_vcas_ecu_with_secoc_brakes_on_authenticated_requests_only(keys, tmp_pat
     seen: list[can.Message] = []
     try:
         cli = threading.Thread(target=lambda: rc.append(main(
-            ["ecu", "-i", "virtual", "-c", channel, "--duration-s", "1.0", "--secoc-key",
+            ["ecu", "-i", "virtual", "-c", channel, "--duration-s", "1.5", "--secoc-key",
              str(ecu_key), "--freshness-file", str(fv), "--verbose"])))
         cli.start()
-        time.sleep(0.15)
+        # send only once the ECU is on the bus (its first status frame): the sync pair must
+        # reach it, the next one is a second later
+        deadline = time.monotonic() + 10.0
+        while time.monotonic() < deadline:
+            m = peer.recv(0.05)
+            if m is not None:
+                seen.append(m)
+                break
+        assert seen, "vcas ecu sent nothing within 10 s"
         tx = SecOCTransmitter(DB, load_key_file(gw_key), FreshnessManager(),
                               ("VCAS_BRAKE_REQUEST", "VEHICLE_DYNAMICS"))
         t0 = time.monotonic()

@@ -177,10 +177,13 @@ def handler(args: argparse.Namespace) -> int:
         t0 = time.monotonic()
         node.run(stop, duration_s=duration)
         c = ecu.counters
+        # with SecOC the node also sends authenticator and sync frames: count the status frames
+        status_sent = (tx_filter.tx.frames_authenticated if tx_filter is not None
+                       else node.stats['tx_frames'])
         rejects = {k: v for k, v in c.items()
                    if v and k not in ("ACCEPTED", "IGNORED", "RX_OVERFLOW", "MALFORMED")}
         print(f"{PROG}: stopped after {time.monotonic() - t0:.1f} s in state {ecu.state}: "
-              f"{node.stats['tx_frames']} status frames sent, {c['ACCEPTED']} requests honoured, "
+              f"{status_sent} status frames sent, {c['ACCEPTED']} requests honoured, "
               f"rejected {rejects or 'none'}", flush=True)
         if rx_filter is not None:
             sc = rx_filter.counts

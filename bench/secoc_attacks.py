@@ -58,7 +58,8 @@ def markdown(rows) -> str:
     for r in rows:
         what = r["outcome"]
         if r["false_brake"]:
-            what += " (**false brake**)"
+            what = (f"**false brake** to {r['ego_final_speed_kmh']:g} km/h (V-CAS: "
+                    f"{r['outcome']})")
         if r["aeb_lost"]:
             what += f" at {r['impact_speed_kmh']:g} km/h (**AEB lost**)"
         if not r["fired"]:

@@ -61,7 +61,9 @@ def add_subparser(subparsers) -> argparse.ArgumentParser:
     run.add_argument("--fault", action="append", default=[], metavar="NAME[:ARG][@WHEN]",
                      help="inject a fault (repeatable): drop:PCT%%, drop-burst:DUR, delay:DUR, "
                           "corrupt-crc:PCT%%, stuck-counter, skip-counter, second-sender, "
-                          "ecu-silent:AT_S, camera-freeze:AT_S, detector-dropout:AT_S:DURATION_S")
+                          "ecu-silent:AT_S, camera-freeze:AT_S, detector-dropout:AT_S:DURATION_S; "
+                          "attacks: forge-brake[:EVERY], forge-release, forge-kickdown[:EVERY], "
+                          "replay, flood[:RATE_HZ]")
     run.add_argument("--out", type=Path, default=None, metavar="DIR",
                      help="output directory (default: out/hil/SCENARIO)")
     run.add_argument("--realtime", action="store_true",
@@ -122,7 +124,8 @@ def _common(p: argparse.ArgumentParser) -> None:
     p.add_argument("--param", action="append", default=[], metavar="SECTION.KEY=VALUE",
                    help="override one config value, e.g. risk.fcw_lead_s=2.4 (repeatable)")
     p.add_argument("--bench", action="append", default=[], metavar="KEY=VALUE",
-                   help="bench parameter, e.g. sensor.latency_s=0.08 or ecu_tick_s=0.001")
+                   help="bench parameter, e.g. sensor.latency_s=0.08, ecu_tick_s=0.001 or "
+                        "secoc=true (SecOC on the bench's bus, TEST-ONLY key in OUT/secoc)")
 
 
 # -- parsing helpers ---------------------------------------------------------------------------

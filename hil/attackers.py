@@ -114,9 +114,9 @@ class Attacker:
         pending: list = []
         while True:
             msg = self.bus.recv(0)
-            if msg is None or msg.is_extended_id:
-                if msg is None:
-                    break
+            if msg is None:
+                break
+            if msg.is_extended_id:
                 continue
             fid, data = msg.arbitration_id, bytes(msg.data)
             if fid in self._data_ids and len(data) == 8:

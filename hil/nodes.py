@@ -56,10 +56,14 @@ RATES: tuple[Rate, ...] = (
     Rate("bus-read", 8, "event: any frame sent in this instant (socketcan: also bench.socketcan_poll_s)",
          "", "BRAKE_ECU_STATUS (vehicle: ACTUAL_DECEL), every frame (recorder)",
          "ego deceleration; trace file, E2E check, timeline events"),
-    Rate("sampler", 9, "bench.sample_period_s", "",
-         "world, risk, bus events", "report.png series"),
-    Rate("world", 10, "bench.step_s", "",
-         "ego deceleration (bus-read)", "ego and target motion, contact; the run's end"),
+    Rate("pwm-brake", 9, "event: any instant a node touched the bus (the gateway's steps)", "",
+         "the PWM pin's duty, Supervisor.status.can_degraded (bench.pwm_brake: backup/both)",
+         "the PWM brake module's demand (hil.pwm_brake)"),
+    Rate("sampler", 10, "bench.sample_period_s", "",
+         "world, risk, bus events, both brake channels", "report.png series"),
+    Rate("world", 11, "bench.step_s", "",
+         "ego deceleration: max(bus-read, pwm-brake), tyre-capped",
+         "ego and target motion, contact; the run's end"),
 )
 
 ORDER = {r.node: r.order for r in RATES}
@@ -347,21 +351,45 @@ class BusRead(_Node):
         return False
 
 
+class PwmBrake(_Node):
+    """The brake module on the PWM line (:mod:`hil.pwm_brake`): after every instant in which the
+    gateway stepped, it takes the pin's duty and, in ``backup``, whether the supervisor says the
+    CAN path is degraded (its decision, read from its status, not made again here)."""
+
+    name = "pwm-brake"
+
+    def __init__(self, module, supervisor, pwm, mode: str) -> None:
+        from hil.pwm_brake import is_armed
+
+        super().__init__()
+        self.module, self.supervisor, self.pwm, self.mode = module, supervisor, pwm, mode
+        self._armed = is_armed
+
+    def fire(self, tick, t):
+        self.module.command(t, self.pwm.duty_pct,
+                            self._armed(self.mode, self.supervisor.status.can_degraded))
+        return False
+
+
 class Sampler(_Node):
     """The report.png series, every ``sample_period_s``."""
 
     name = "sampler"
 
     def __init__(self, timeline, world, perception: Perception, events, bus_read: BusRead,
-                 pwm) -> None:
+                 pwm, brakes=None) -> None:
         super().__init__()
         self.timeline, self.world, self.perception = timeline, world, perception
         self.events, self.bus_read, self.pwm = events, bus_read, pwm
+        self.brakes = brakes
 
     def args(self, t):
         p = self.perception
-        return (t, self.world, p.last_risk, self.events, self.bus_read.decel_mps2,
-                self.pwm.duty_pct, p.last_info)
+        can = self.bus_read.decel_mps2
+        pwm_decel = self.brakes.pwm_at(t) if self.brakes is not None else 0.0
+        applied = self.brakes.applied_now(can, pwm_decel) if self.brakes is not None else can
+        return (t, self.world, p.last_risk, self.events, can, self.pwm.duty_pct, p.last_info,
+                pwm_decel, applied)
 
     def fire(self, tick, t):
         self.timeline.sample(*self.args(t))

@@ -386,7 +386,8 @@ def _legend(ax) -> None:
 
 def write_plot(path: str | Path, timeline, rep: dict) -> None:
     """report.png: gap, TTC, confidence with the brake threshold, REQUEST_MODE, ECU_STATE (unknown
-    while no status comes), requested vs actual decel, speeds; fault starts and contact marked."""
+    while no status comes), requested decel vs both brake channels (CAN's ACTUAL_DECEL, the PWM
+    brake module) and what the ego got, speeds; fault starts and contact marked."""
     import matplotlib
 
     matplotlib.use("Agg", force=True)
@@ -418,7 +419,18 @@ def write_plot(path: str | Path, timeline, rep: dict) -> None:
     _ecu_axis(axes[4], t, d, rep)
     ax = axes[5]
     ax.step(t, d["req_decel_mps2"], where="post", label="requested TARGET_DECEL")
-    ax.plot(t, d["actual_decel_mps2"], label="ACTUAL_DECEL (applied)")
+    ch = rep.get("brake_channels") or {}
+    mode = ch.get("pwm_brake", "none")
+    ax.plot(t, d["actual_decel_mps2"], label="CAN channel: ACTUAL_DECEL (bus)")
+    if mode != "none":
+        ax.plot(t, d["pwm_brake_decel_mps2"], "--", color="C2",
+                label=f"PWM channel: brake module ({mode})")
+        ax.plot(t, d["applied_decel_mps2"], ":", color="k", lw=1.5,
+                label="applied to the ego (max, tyre-capped)")
+        armed = ch.get("pwm", {}).get("first_armed_t_s")
+        if armed is not None and mode == "backup":
+            ax.axvline(armed, color="C2", ls="-.", lw=1,
+                       label=f"PWM module armed (CAN degraded) at {armed:.2f} s")
     ax.set_ylabel("m/s^2")
     ax = axes[6]
     ax.plot(t, d["ego_speed_kmh"], label="ego")

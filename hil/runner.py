@@ -62,6 +62,7 @@ from hil import nodes as N
 from hil.bus import BenchError, BusSpec, open_bench_bus, parse_bus
 from hil.clock import Pacer, Scheduler, SimClock
 from hil.faults import FaultPlan, RogueSender, TapBus
+from hil.pwm_brake import PWM_BRAKE_MODES, BrakeChannels, PwmBrakeModule, PwmBrakeParams
 from hil.report import build_report, write_plot
 from hil.scenarios import Scenario
 from hil.sensors import SensorConfig
@@ -110,6 +111,14 @@ class BenchConfig:
     realtime_max_lag_s: float = 0.004  # paced runs: fall at most this far behind, then slip
     realtime_sleep_min_s: float = 0.001  # paced runs: sleep only when this far ahead (syscalls)
     socketcan_poll_s: float = 0.002  # socketcan: vehicle and recorder read their sockets this often
+    # the brake module on the gateway's PWM line, the second actuator (hil.pwm_brake):
+    # backup = applies only while the supervisor says the CAN path is degraded; both; none
+    pwm_brake: str = "backup"
+    pwm_brake_dead_time_s: float = 0.05  # the module's own dead time
+    pwm_brake_tau_s: float = 0.15  # its first-order lag
+    pwm_brake_min_duty_pct: float = 50.0  # below this duty the module brakes nothing
+    pwm_brake_max_decel_mps2: float = 10.0  # deceleration at 100 % duty (linear in the duty)
+    tyre_limit_mps2: float = 10.0  # ego: max(CAN, PWM) is capped here (= the ECU's saturation)
     sensor: SensorConfig = field(default_factory=SensorConfig)
 
     def __post_init__(self) -> None:
@@ -126,6 +135,16 @@ class BenchConfig:
                   "ecu_start_timeout_s", "realtime_max_lag_s", "realtime_sleep_min_s"):
             if not (math.isfinite(getattr(self, k)) and getattr(self, k) >= 0):
                 raise ValueError(f"{k} must be >= 0")
+        if self.pwm_brake not in PWM_BRAKE_MODES:
+            raise ValueError(f"pwm_brake must be one of {', '.join(PWM_BRAKE_MODES)}, "
+                             f"got '{self.pwm_brake}'")
+        self.pwm_brake_params()  # its range checks
+        if not (math.isfinite(self.tyre_limit_mps2) and 0 < self.tyre_limit_mps2 <= 20):
+            raise ValueError("tyre_limit_mps2 must lie in (0, 20] m/s^2")
+
+    def pwm_brake_params(self) -> PwmBrakeParams:
+        return PwmBrakeParams(self.pwm_brake_dead_time_s, self.pwm_brake_tau_s,
+                              self.pwm_brake_min_duty_pct, self.pwm_brake_max_decel_mps2)
 
 
 @dataclass(frozen=True, slots=True)
@@ -178,10 +197,14 @@ def run(opts: RunOptions) -> dict:
         b.dynamics = b.every(N.Vehicle(b.vehicle, b.world, opts.scenario.accel_pedal_pct))
         b.bus_read = N.BusRead(b.vehicle, b.recorder)
         sched.on_activity(b.bus_read)
+        b.pwm_brake = N.PwmBrake(b.brakes.module, b.supervisor, b.pwm, bench.pwm_brake) \
+            if b.brakes.module is not None else None
+        if b.pwm_brake is not None:  # the pin and the supervisor's decision, after each step
+            sched.on_activity(b.pwm_brake)
         if b.bus.realtime:  # other processes send on their own clock: read the sockets too
             b.every(b.bus_read, period="bench.socketcan_poll_s")
         b.sampler = b.every(N.Sampler(b.timeline, b.world, b.perception, b.events, b.bus_read,
-                                      b.pwm))
+                                      b.pwm, b.brakes))
         b.start()
         k_end = b.closed_loop()
         b.tail(k_end)
@@ -354,6 +377,9 @@ class _Bench:
         self.world = World(self.opts.scenario)
         self.end = _End(self.opts.scenario, self.bench, self.world)
         self.vehicle = VehicleNode(self.veh_bus, self.db, hold_s=self.bench.vehicle_hold_s)
+        bench = self.bench
+        module = PwmBrakeModule(bench.pwm_brake_params()) if bench.pwm_brake != "none" else None
+        self.brakes = BrakeChannels(bench.pwm_brake, module, bench.tyre_limit_mps2)
         ev, rec = self.events, self.recorder
         rec.on_request = lambda t, sig: ev.on_request(t, sig, self.world)
         rec.on_status = ev.on_status
@@ -370,6 +396,7 @@ class _Bench:
     def closed_loop(self) -> int:
         """Every due instant, and the world between them; returns the last tick of the run."""
         sched, world, end, read = self.sched, self.world, self.end, self.bus_read
+        applied = self.brakes.applied
         dt = self.bench.step_s
         k = 0
         nxt = sched.next_due()
@@ -382,7 +409,8 @@ class _Bench:
                 nxt = sched.next_due()
             if end.decided(k * dt):
                 break
-            world.step(dt, read.decel_mps2)
+            # the ego brakes with both channels: max(CAN, PWM module), capped by the tyres
+            world.step(dt, applied(k * dt, read.decel_mps2, dt))
             k += 1
         self.clock.now = self.t_end = k * dt
         self.loop_wall_s = time.perf_counter() - (self.pacer.start if self.pacer is not None
@@ -438,6 +466,7 @@ class _Bench:
             wall_s=time.perf_counter() - wall0, loop_wall_s=self.loop_wall_s,
             loop_cpu_s=self.loop_cpu_s, channel=self.bus.channel, sent=sent,
             camera=self.camera, decided=self.end.is_decided())
+        report["brake_channels"] = self.brakes.report()
         # a timed fault the run never reached, or @brake without a brake request
         report["faults_not_fired"] = opts.faults.not_fired(self.t_end, self.gw_bus.armed())
         report["realtime_slip_s"] = round(self.pacer.slipped_s, 4) if self.realtime else None

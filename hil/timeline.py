@@ -73,12 +73,15 @@ class Timeline:
 
     KEYS = ("t_s", "gap_m", "clearance_m", "ttc_true_s", "ttc_est_s", "confidence", "req_mode",
             "req_decel_mps2", "actual_decel_mps2", "ego_speed_kmh", "target_speed_kmh",
-            "pwm_duty_pct", "ecu_state")
+            "pwm_duty_pct", "ecu_state", "pwm_brake_decel_mps2", "applied_decel_mps2")
 
     def __init__(self) -> None:
         self.data = {k: [] for k in self.KEYS}
 
-    def sample(self, t, world, risk, events, decel, duty, info) -> None:
+    def sample(self, t, world, risk, events, decel, duty, info, pwm_decel=0.0,
+               applied=None) -> None:
+        """``decel``: the CAN channel (ACTUAL_DECEL read from the bus); ``pwm_decel``: the PWM
+        brake module; ``applied``: what the ego gets from both (default: ``decel``)."""
         rel = world.relative()
         d = self.data
         d["t_s"].append(t)
@@ -95,15 +98,18 @@ class Timeline:
         d["target_speed_kmh"].append(world.target.speed_mps * 3.6)
         d["pwm_duty_pct"].append(duty)
         d["ecu_state"].append(events.ecu_state if events.ecu_state is not None else -1)
+        d["pwm_brake_decel_mps2"].append(pwm_decel)
+        d["applied_decel_mps2"].append(decel if applied is None else applied)
 
-    def sample_final(self, t, world, risk, events, decel, duty, info) -> None:
+    def sample_final(self, t, world, risk, events, decel, duty, info, pwm_decel=0.0,
+                     applied=None) -> None:
         """The last sample, at the end of the recording (replaces one taken at the same time, so
         the series end with the frames recorded last)."""
         d = self.data
         while d["t_s"] and d["t_s"][-1] >= t - 1e-9:
             for v in d.values():
                 v.pop()
-        self.sample(t, world, risk, events, decel, duty, info)
+        self.sample(t, world, risk, events, decel, duty, info, pwm_decel, applied)
 
     def arrays(self) -> dict[str, np.ndarray]:
         return {k: np.asarray(v, dtype=float) for k, v in self.data.items()}

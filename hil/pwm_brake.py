@@ -116,6 +116,8 @@ class PwmBrakeModule:
         self.demand_mps2 = 0.0
         self.armed = False
         self.first_armed_s: float | None = None
+        self.armed_s = 0.0  # how long it was armed, up to the last command
+        self._armed_since: float | None = None
         self._idle = True  # demand 0 in force and output 0: decel_at is 0 without integrating
         self._t_s = 0.0
         self._changed_s = -math.inf  # when the demand last changed
@@ -125,6 +127,9 @@ class PwmBrakeModule:
         armed = bool(armed)
         if armed and self.first_armed_s is None:
             self.first_armed_s = t_s
+        if self.armed and self._armed_since is not None:
+            self.armed_s += max(0.0, t_s - self._armed_since)
+        self._armed_since = t_s if armed else None
         self.armed = armed
         demand = duty_to_decel(duty_pct, self.params) if armed else 0.0
         if demand == self.demand_mps2:
@@ -216,14 +221,20 @@ class BrakeChannels:
         names = [n for n, c in (("can", self.can), ("pwm", self.pwm)) if c.first_s is not None]
         return "+".join(names) or "none"
 
-    def report(self) -> dict:
+    def report(self, gateway_first_brake_t_s: float | None = None) -> dict:
+        """The report's ``brake_channels``; ``gateway_first_brake_t_s``: when the gateway's
+        policy first commanded braking (its PWM duty first above 0: duty and CAN mode follow the
+        same stage), so a channel that applied earlier braked on nobody's command."""
         m = self.module
+        g = gateway_first_brake_t_s
         out = {"pwm_brake": self.mode, "braked_by": self.braked_by(),
+               "gateway_first_brake_command_t_s": None if g is None else round(g, 4),
                "tyre_limit_mps2": self.tyre_limit_mps2,
                "can": self.can.summary(), "pwm": self.pwm.summary()}
         if m is not None:
             out["pwm"]["first_armed_t_s"] = None if m.first_armed_s is None \
                 else round(m.first_armed_s, 3)
+            out["pwm"]["armed_s"] = round(m.armed_s, 3)
             p = m.params
             out["pwm_module"] = {"dead_time_s": p.dead_time_s, "tau_s": p.tau_s,
                                  "min_duty_pct": p.min_duty_pct,

@@ -466,7 +466,9 @@ class _Bench:
             wall_s=time.perf_counter() - wall0, loop_wall_s=self.loop_wall_s,
             loop_cpu_s=self.loop_cpu_s, channel=self.bus.channel, sent=sent,
             camera=self.camera, decided=self.end.is_decided())
-        report["brake_channels"] = self.brakes.report()
+        report["brake_channels"] = self.brakes.report(
+            gateway_first_brake_t_s=next((t for t, d in self.pwm.trace if d > 0.0), None))
+        report["state_changes"] = self.events.changes_named(db)
         # a timed fault the run never reached, or @brake without a brake request
         report["faults_not_fired"] = opts.faults.not_fired(self.t_end, self.gw_bus.armed())
         report["realtime_slip_s"] = round(self.pacer.slipped_s, 4) if self.realtime else None

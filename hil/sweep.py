@@ -16,6 +16,10 @@ Suites (:data:`SUITES`):
   The grid's values replace the user's ``--bench sensor.noise_rel_pct / dropout_pct / seed``.
 * ``robustness-mini``: the same machinery on 3 scenarios x 2 x 2 x 2 noise levels x 1 seed
   (24 runs), for tests and a quick look.
+* ``faults``: every fault kind of ``hil.faults.FAULTS`` at its levels on CCRs 20, CCRs 40 and
+  CCRm 50 km/h x sensor seeds 1..3 (:mod:`hil.fault_suite`, 153 runs); run id
+  ``SCENARIO.CASE.sSEED``; also writes ``faults.csv``, ``faults.md`` and ``faults_summary.md``.
+  ``faults-mini``: 3 of its runs (tests).
 
 ``only`` keeps the runs whose id, or whose noise tag (``j5-d10-``), starts with one of the
 prefixes; a prefix that selects nothing, or an ``out_dir`` that cannot be a directory, is a
@@ -67,7 +71,7 @@ __all__ = ["ENGINES", "ROBUSTNESS", "SUITES", "VOLATILE_KEYS", "RunSpec", "Sweep
            "error_row", "plan", "read_results", "run_sweep", "summarize", "summarize_noise",
            "write_robustness_plot", "write_summary_plot"]
 
-SUITES = ("euro-ncap", "robustness", "robustness-mini")
+SUITES = ("euro-ncap", "robustness", "robustness-mini", "faults", "faults-mini")
 
 #: per robustness suite: scenario filter, jitter %, dropout %, extra latency ms, seeds
 ROBUSTNESS = {
@@ -107,6 +111,7 @@ class RunSpec:
     scenario: Scenario
     bench: dict = field(default_factory=dict)  # merged over the user's --bench data
     tags: dict = field(default_factory=dict)  # extra row columns (the noise cell, the seed)
+    faults: tuple = ()  # --fault specs of the run (fault suites)
 
 
 # -- suites --------------------------------------------------------------------------------------
@@ -114,6 +119,12 @@ def plan(name: str, bench_data: dict | None = None) -> list[RunSpec]:
     """The runs of a suite, in suite order."""
     if name == "euro-ncap":
         return [RunSpec(s.name, s) for s in euro_ncap_matrix()]
+    from hil.fault_suite import FAULT_SUITES
+
+    if name in FAULT_SUITES:
+        from hil.fault_suite import plan as fault_plan
+
+        return fault_plan(name, bench_data)
     if name not in ROBUSTNESS:
         raise UserError(f"unknown suite '{name}'; known: {', '.join(SUITES)}")
     grid = ROBUSTNESS[name]
@@ -151,7 +162,8 @@ def select_only(name: str, specs: list[RunSpec], only: list[str]) -> list[RunSpe
             known = list(dict.fromkeys(n.split("-")[0] + "-" for n in names
                                        if not n.startswith("fa-")))
             fa = [n for n in names if n.startswith("fa-")]
-            noise = " and noise tags such as j5-d10-l100-s1" if specs[0].tags else ""
+            noise = (" and fault cases such as ecu-silent" if specs[0].faults else
+                     " and noise tags such as j5-d10-l100-s1") if specs[0].tags else ""
             raise UserError(
                 f"--only {prefix!r}: no run of {name} starts with it; known prefixes: "
                 f"{', '.join(known)} (e.g. ccrs-40kmh-, ccrm-55kmh-m50pct, ccrb-12m-6mps2-), "
@@ -182,7 +194,9 @@ def error_row(job: tuple, error: str) -> dict:
 
 # the worker: everything it needs travels as plain data
 def _work(job: tuple) -> dict:
-    scn, out_dir, scorer, sensor, config_data, bench_data, plots, key, run_id, tags = job
+    scn, out_dir, scorer, sensor, config_data, bench_data, plots, key, run_id, tags = job[:10]
+    faults = job[10] if len(job) > 10 else ()
+    from hil.faults import parse_faults
     from hil.runner import BenchConfig, RunOptions, run
     from vcas.config import AppConfig, build
 
@@ -190,10 +204,15 @@ def _work(job: tuple) -> dict:
         app = AppConfig(config_data, source="sweep config")
         bench = build(BenchConfig, bench_data, where="", source="--bench")
         rep = run(RunOptions(scn, Path(out_dir), scorer=scorer, sensor=sensor, plot=plots,
-                             app_config=app, bench=bench))
+                             app_config=app, bench=bench, faults=parse_faults(faults)))
+        row = {"run": run_id, "key": key, **_row(rep), **tags}
+        if faults:
+            from hil.fault_suite import fault_row
+
+            row.update(fault_row(rep, faults[0], tags.get("fault_kind", "can")))
     except Exception as exc:  # noqa: BLE001 - one broken run must not lose the others
         return error_row(job, f"{type(exc).__name__}: {exc}")
-    return {"run": run_id, "key": key, **_row(rep), **tags}
+    return row
 
 
 _CODE_DIRS = ("hil", "vcas", "actuation", "firmware_sim", "dbc")
@@ -343,11 +362,15 @@ def run_sweep(name: str, out_dir: Path, *, jobs: int = 2, scorer: str = "ttc",
     jobs_list = []
     for s in specs:
         bench = merge(bench_data or {}, s.bench)
-        key = _run_key({"scenario": {"name": s.scenario.name, **s.scenario.parameters()},
-                        "scorer": scorer, "sensor": sensor, "config": config_data or {},
-                        "bench": bench, "plots": plots, "code": code})
+        spec_data = {"scenario": {"name": s.scenario.name, **s.scenario.parameters()},
+                     "scorer": scorer, "sensor": sensor, "config": config_data or {},
+                     "bench": bench, "plots": plots, "code": code}
+        if s.faults:
+            spec_data["faults"] = list(s.faults)
+        key = _run_key(spec_data)
         jobs_list.append((s.scenario, str(out_dir / "runs" / s.run_id), scorer, sensor,
-                          config_data or {}, bench, plots, key, s.run_id, dict(s.tags)))
+                          config_data or {}, bench, plots, key, s.run_id, dict(s.tags),
+                          tuple(s.faults)))
     st = _State(specs)
     old = read_results(out_dir / "results.jsonl") if resume else []
     by_key = {r["key"]: r for r in old if r.get("outcome") != "error"}
@@ -407,9 +430,16 @@ def _finish(name, out_dir: Path, st: _State, jobs_list, wall_s: float, interrupt
                "totals": summarize(rows), "cpu_count": os.cpu_count()}
     if name in ROBUSTNESS:
         summary["noise_cells"] = summarize_noise(rows)
+    from hil.fault_suite import FAULT_SUITES
+
+    faults = name in FAULT_SUITES
+    if faults:
+        from hil.fault_suite import write_tables
+
+        summary["fault_table"] = write_tables(out_dir, rows)
     summary["runs"] = rows
     (out_dir / "summary.json").write_text(json.dumps(summary, indent=2) + "\n")
-    if rows:
+    if rows and not faults:  # the fault suite's summary is its table (faults.md)
         (write_robustness_plot if name in ROBUSTNESS else write_summary_plot)(
             out_dir / "summary.png", summary)
         summary["summary_png"] = str(out_dir / "summary.png")

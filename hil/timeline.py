@@ -11,7 +11,16 @@ import numpy as np
 
 from actuation.command import RequestMode
 
-__all__ = ["Events", "Timeline"]
+__all__ = ["CHANGE_SIGNALS", "Events", "Timeline"]
+
+#: signals whose every change Events keeps with its time (the report's ``state_changes``: when
+#: the ECU and the gateway first said what, e.g. the fault suite's detection times), per message
+CHANGE_SIGNALS = {
+    "VCAS_BRAKE_REQUEST": ("REQUEST_MODE",),
+    "BRAKE_ECU_STATUS": ("ECU_STATE", "REJECT_REASON", "DTC", "FOREIGN_SENDER"),
+    "VCAS_HEARTBEAT": ("SYSTEM_STATE", "FAULT_CODE", "CAN_DEGRADED", "PWM_ACTIVE"),
+}
+MAX_CHANGES = 64  # per signal: a run's first changes, bounded (a churning REJECT_REASON)
 
 
 class Events:
@@ -33,8 +42,35 @@ class Events:
         self.hb_system: dict[int, int] = {}
         self.hb_cams_bad = 0
         self.last_hb = None
+        self.changes: dict[str, list[tuple[float, int]]] = {}
+
+    def _changes(self, t, sig, names) -> None:
+        ch = self.changes
+        for name in names:
+            v = sig.get(name)
+            if v is None:
+                continue
+            v = int(v)
+            lst = ch.get(name)
+            if lst is None:
+                ch[name] = [(t, v)]
+            elif lst[-1][1] != v and len(lst) < MAX_CHANGES:
+                lst.append((t, v))
+
+    def changes_named(self, db) -> dict[str, list[list]]:
+        """``state_changes`` of the report: signal -> [[t_s, value name], ...] (DBC choices)."""
+        out = {}
+        for msg_name, names in CHANGE_SIGNALS.items():
+            msg = db.get_message_by_name(msg_name)
+            for name in names:
+                if name not in self.changes:
+                    continue
+                choices = msg.get_signal_by_name(name).choices or {}
+                out[name] = [[round(t, 4), str(choices.get(v, v))] for t, v in self.changes[name]]
+        return out
 
     def on_request(self, t, sig, world) -> None:
+        self._changes(t, sig, CHANGE_SIGNALS["VCAS_BRAKE_REQUEST"])
         mode = int(sig["REQUEST_MODE"])
         self.req_mode = mode
         self.req_decel = float(sig["TARGET_DECEL"])
@@ -49,6 +85,7 @@ class Events:
                 self.first_brake = (t, world.relative().ttc_s)
 
     def on_status(self, t, sig) -> None:
+        self._changes(t, sig, CHANGE_SIGNALS["BRAKE_ECU_STATUS"])
         st = int(sig["ECU_STATE"])
         self.ecu_state = st
         self.ecu_states[st] = self.ecu_states.get(st, 0) + 1
@@ -56,6 +93,7 @@ class Events:
         self.reject_reasons[rr] = self.reject_reasons.get(rr, 0) + 1
 
     def on_heartbeat(self, t, sig) -> None:
+        self._changes(t, sig, CHANGE_SIGNALS["VCAS_HEARTBEAT"])
         self.last_hb = sig
         fc = int(sig["FAULT_CODE"])
         self.hb_faults[fc] = self.hb_faults.get(fc, 0) + 1

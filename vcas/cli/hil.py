@@ -75,15 +75,18 @@ def add_subparser(subparsers) -> argparse.ArgumentParser:
     run.set_defaults(func=_run)
 
     sw = sub.add_parser(
-        "sweep", help="run a whole test suite (euro-ncap, robustness) on a process pool or Ray",
+        "sweep", help="run a whole test suite (euro-ncap, robustness, faults) on a process pool "
+                      "or Ray",
         description="Run every run of a suite: euro-ncap (every CCRs, CCRm, CCRb test at every "
                     "overlap and every false-activation case, 126 runs), robustness (the Euro "
                     "NCAP tests at 100 % overlap and the false-activation cases x box jitter "
                     "0/5/10 % x dropouts 0/10/20 % x extra latency 0/50/100/150 ms x 2 seeds, "
-                    "2160 runs) or robustness-mini (24 runs). Rows stream into OUT/results.jsonl "
-                    "as runs finish; OUT/summary.json and OUT/summary.png at the end, also after "
-                    "Ctrl-C (for the runs that finished).")
-    sw.add_argument("suite", help="euro-ncap, robustness or robustness-mini")
+                    "2160 runs), robustness-mini (24 runs), faults (every fault kind at its "
+                    "levels on CCRs 20/40 and CCRm 50 x 3 seeds, 153 runs, with the table "
+                    "OUT/faults.md, .csv and faults_summary.md) or faults-mini (3 runs). Rows "
+                    "stream into OUT/results.jsonl as runs finish; OUT/summary.json and "
+                    "OUT/summary.png at the end, also after Ctrl-C (for the runs that finished).")
+    sw.add_argument("suite", help="euro-ncap, robustness, robustness-mini, faults or faults-mini")
     sw.add_argument("--jobs", type=int, default=2, metavar="N",
                     help="worker processes, or Ray CPUs of a local Ray (default 2)")
     sw.add_argument("--engine", default="pool", choices=("pool", "ray"),
@@ -103,7 +106,8 @@ def add_subparser(subparsers) -> argparse.ArgumentParser:
     sw.add_argument("--plots", action="store_true", help="also write report.png for every run")
     sw.add_argument("--only", action="append", default=[], metavar="PREFIX",
                     help="only runs whose id starts with PREFIX (repeatable), e.g. ccrb-; in a "
-                         "robustness suite also a noise tag, e.g. j10-d20-")
+                         "robustness suite also a noise tag, e.g. j10-d20-, in a faults suite "
+                         "a fault case, e.g. ecu-silent")
     sw.add_argument("--json", action="store_true",
                     help="print summary.json (totals and every row) instead of the summary line")
     sw.set_defaults(func=_sweep)
@@ -277,6 +281,8 @@ def _sweep(args) -> int:
 def sweep_line(summary: dict, args, out: Path) -> str:
     """The one line `vcas hil sweep` prints (without the final full stop)."""
     t = summary["totals"]
+    if summary.get("fault_table") is not None:
+        return fault_sweep_line(summary, args, out)
     how = f"{args.jobs} jobs" if args.engine == "pool" else \
         (f"ray at {args.address}" if args.address else f"local ray, {args.jobs} CPUs")
     distinct = summary.get("distinct_runs")
@@ -294,6 +300,27 @@ def sweep_line(summary: dict, args, out: Path) -> str:
             + (f" (+ {Path(summary['results_parquet']).name})"
                if summary.get("results_parquet") else "")
             + f"  Summary: {out / 'summary.json'}  Plot: {out / 'summary.png'}")
+
+
+def fault_sweep_line(summary: dict, args, out: Path) -> str:
+    """`vcas hil sweep faults`: the line (without the final full stop)."""
+    cases = summary["fault_table"]["cases"]
+    t = summary["totals"]
+
+    def total(kinds, key):
+        return sum(c[key] for c in cases if c["kind"] in kinds)
+    runs_ce = total(("can", "ecu", "attack"), "runs")
+    runs_cam = total(("camera",), "runs")
+    return (f"{summary['suite']} sweep (scorer {args.scorer}, sensor {args.sensor}, {args.jobs} "
+            f"jobs): {t['runs']} runs in {summary['wall_time_s']:.1f} s; CAN/ECU faults: "
+            f"{total(('can', 'ecu', 'attack'), 'detected')}/{runs_ce} detected, "
+            f"{total(('can', 'ecu', 'attack'), 'collisions')} collisions, "
+            f"{total(('can', 'ecu', 'attack'), 'unrequested_brakes')} unrequested brakes; camera "
+            f"faults: {total(('camera',), 'meets_target')}/{runs_cam} warned without a false "
+            f"brake; target met in {total(('can', 'ecu', 'attack', 'camera'), 'meets_target')}/"
+            f"{t['runs']} runs" + (f", {t['errors']} runs FAILED" if t["errors"] else "")
+            + f". Table: {out / 'faults.md'} (per case: {out / 'faults_summary.md'})  "
+            f"Results: {out / 'results.jsonl'}")
 
 
 def handler(args) -> int:

@@ -170,12 +170,19 @@ def fault_row(rep: dict, spec: str, kind: str) -> dict:
             if hit:
                 ecu.append((hit[0], f"{sig} {hit[1]}"))
         codes = _GW_CAMERA_CODES if kind == "camera" else _GW_CAN_CODES
+        bc = rep.get("brake_channels") or {}
+        armed = (bc.get("pwm") or {}).get("first_armed_t_s")
+        if kind != "camera" and bc.get("pwm_brake") == "backup" and armed is not None \
+                and armed >= t0 - 1e-9:
+            # the supervisor's own decision, seen before its next 100 ms heartbeat says it
+            gw.append((armed, "supervisor CAN degraded"))
         hit = _first(ch, "FAULT_CODE", codes, t0)
         if hit:
             gw.append((hit[0], f"FAULT_CODE {hit[1]}"))
     e2e = (rep.get("ecu_e2e") or {}).get("VCAS_BRAKE_REQUEST") or {}
     e2e_seen = {k: e2e[k] for k in _ECU_E2E if e2e.get(k)}
     ecu.sort()
+    gw.sort()
     first = min([t for t, _ in ecu + gw], default=None)
     detected_by = [w for _, w in ecu] + (
         [f"E2E {' '.join(f'{k} x{v}' for k, v in e2e_seen.items())}"] if e2e_seen and kind != "camera" else [])
@@ -185,7 +192,8 @@ def fault_row(rep: dict, spec: str, kind: str) -> dict:
         gateway_detected=", ".join(f"{w} @{t:.3f}" for t, w in gw) or None,
         detected=bool(ecu or gw or (e2e_seen and kind != "camera")),
         detected_by=("ECU: " + "; ".join(detected_by) if detected_by else "")
-        + (" | " if detected_by and gw else "") + ("gateway: " + gw[0][1] if gw else ""),
+        + (" | " if detected_by and gw else "") + ("gateway: " + "; ".join(w for _, w in gw)
+                                                    if gw else ""),
         detection_delay_s=round(first - t0, 3) if (first is not None and t0 is not None) else None,
     )
     safe = _first(ch, "SYSTEM_STATE", {"DEGRADED", "FAULT"}, t0) if t0 is not None else None

@@ -13,7 +13,9 @@ A case's ``kind`` says what is expected of it:
 
 * ``can`` / ``ecu`` (a fault on the request path or of the brake ECU): detected (by the ECU:
   ECU_STATE TIMEOUT/FAULT, a fault REJECT_REASON, a DTC, FOREIGN_SENDER, or its E2E receiver
-  counting lost/wrong frames; by the gateway: a heartbeat FAULT_CODE of the CAN path), the
+  counting lost/wrong frames, timed by feeding the trace's request frames to a receiver with the
+  ECU's E2E settings; by the gateway: the supervisor's CAN-degraded decision, a heartbeat
+  FAULT_CODE of the CAN path; ``detection_delay_s`` = the first of these - the injection), the
   collision avoided (through the PWM channel where CAN is lost), and no brake the gateway did not
   ask for (``unrequested_brake``: a channel braking before the gateway's policy first commanded
   PARTIAL/FULL, ``brake_channels.gateway_first_brake_command_t_s``).
@@ -143,6 +145,30 @@ def _onsets(changes: dict, t0: float, t1: float) -> list[float]:
     return out
 
 
+def _e2e_first(rep: dict, t0: float) -> tuple[float, str] | None:
+    """When a request receiver with the ECU's E2E settings (``E2EConfig()``), fed the request
+    frames of the trace (what the ECU received), first said OKSOMELOST, WRONGSEQUENCE, REPEATED
+    or ERROR at or after ``t0``; None without such a frame or a readable trace."""
+    from dbc import load_database
+    from dbc.e2e import E2EConfig, E2EReceiver
+    from hil.trace import read_trace
+
+    try:
+        msg = load_database().get_message_by_name("VCAS_BRAKE_REQUEST")
+        rx = E2EReceiver(msg, E2EConfig())
+        off = rep.get("trace_offset_s") or 0.0
+        for m in read_trace(rep["trace"]):
+            if m.arbitration_id != msg.frame_id or m.is_error_frame or m.is_extended_id:
+                continue
+            t = m.timestamp - off
+            st = rx.receive(bytes(m.data), t).value
+            if t >= t0 - 1e-9 and st in _ECU_E2E:
+                return round(t, 4), st
+    except Exception:  # noqa: BLE001 - no time then; the counts still say it was seen
+        return None
+    return None
+
+
 def _injection_s(rep: dict, spec: str) -> float | None:
     from hil.faults import parse_fault
 
@@ -181,11 +207,15 @@ def fault_row(rep: dict, spec: str, kind: str) -> dict:
             gw.append((hit[0], f"FAULT_CODE {hit[1]}"))
     e2e = (rep.get("ecu_e2e") or {}).get("VCAS_BRAKE_REQUEST") or {}
     e2e_seen = {k: e2e[k] for k in _ECU_E2E if e2e.get(k)}
+    if e2e_seen and kind != "camera" and t0 is not None and rep.get("trace"):
+        hit = _e2e_first(rep, t0)
+        if hit:
+            ecu.append((hit[0], f"E2E {hit[1]}"))
     ecu.sort()
     gw.sort()
     first = min([t for t, _ in ecu + gw], default=None)
     detected_by = [w for _, w in ecu] + (
-        [f"E2E {' '.join(f'{k} x{v}' for k, v in e2e_seen.items())}"] if e2e_seen and kind != "camera" else [])
+        [f"E2E counts {' '.join(f'{k} x{v}' for k, v in e2e_seen.items())}"] if e2e_seen and kind != "camera" else [])
     row.update(
         ecu_detected=", ".join(f"{w} @{t:.3f}" for t, w in ecu) or None,
         ecu_e2e_counts=e2e_seen or None,

@@ -449,7 +449,8 @@ def test_all_requests_corrupt_never_brake_the_ecu_but_pwm_acts(tmp_path, db):
     assert max(float(s["ACTUAL_DECEL"]) for t, n, s in frames if n == "BRAKE_ECU_STATUS") == 0.0
     assert rep["ecu_counters"]["ACCEPTED"] == 0
     assert rep["max_pwm_duty_pct"] >= 60.0  # the second channel still brakes
-    assert rep["collision"] is True
+    # ... and the PWM brake module (hil.pwm_brake, backup) stops the car on its own
+    assert rep["collision"] is False and rep["brake_channels"]["braked_by"] == "pwm"
     # the gateway notices that its requests arrive damaged and says so in its heartbeat
     hb = [s for t, n, s in frames if n == "VCAS_HEARTBEAT" and t > 1.0]
     assert hb and all(str(s["CAN_DEGRADED"]) == "DEGRADED" and str(s["FAULT_CODE"]) == "E2E_ERROR"

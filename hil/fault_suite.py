@@ -178,14 +178,10 @@ def _injection_s(rep: dict, spec: str) -> float | None:
     return f.at_s if f.at_s is not None else rep.get("gateway_first_brake_t_s")
 
 
-def fault_row(rep: dict, spec: str, kind: str) -> dict:
-    """The fault suite's columns of one run (module docstring)."""
-    from hil.faults import parse_fault
-
-    ch = rep.get("state_changes") or {}
-    t0 = _injection_s(rep, spec)
-    row: dict = {"injected_t_s": t0}
+def _detections(rep: dict, ch: dict, t0: float | None, kind: str):
+    """(ECU detections, gateway detections, the ECU's E2E counts): [(t_s, what)], sorted."""
     ecu, gw = [], []
+    bc = rep.get("brake_channels") or {}
     if t0 is not None:
         for sig, vals in (("ECU_STATE", _ECU_STATES), ("REJECT_REASON", _ECU_REJECTS)):
             hit = _first(ch, sig, vals, t0)
@@ -195,67 +191,78 @@ def fault_row(rep: dict, spec: str, kind: str) -> dict:
             hit = _first(ch, sig, {v for _, v in ch.get(sig) or () if v not in ("NONE", "0")}, t0)
             if hit:
                 ecu.append((hit[0], f"{sig} {hit[1]}"))
-        codes = _GW_CAMERA_CODES if kind == "camera" else _GW_CAN_CODES
-        bc = rep.get("brake_channels") or {}
         armed = (bc.get("pwm") or {}).get("first_armed_t_s")
         if kind != "camera" and bc.get("pwm_brake") == "backup" and armed is not None \
                 and armed >= t0 - 1e-9:
             # the supervisor's own decision, seen before its next 100 ms heartbeat says it
             gw.append((armed, "supervisor CAN degraded"))
-        hit = _first(ch, "FAULT_CODE", codes, t0)
+        hit = _first(ch, "FAULT_CODE", _GW_CAMERA_CODES if kind == "camera" else _GW_CAN_CODES,
+                     t0)
         if hit:
             gw.append((hit[0], f"FAULT_CODE {hit[1]}"))
     e2e = (rep.get("ecu_e2e") or {}).get("VCAS_BRAKE_REQUEST") or {}
-    e2e_seen = {k: e2e[k] for k in _ECU_E2E if e2e.get(k)}
-    if e2e_seen and kind != "camera" and t0 is not None and rep.get("trace"):
+    e2e_seen = {k: e2e[k] for k in _ECU_E2E if e2e.get(k)} if kind != "camera" else {}
+    if e2e_seen and t0 is not None and rep.get("trace"):
         hit = _e2e_first(rep, t0)
         if hit:
             ecu.append((hit[0], f"E2E {hit[1]}"))
-    ecu.sort()
-    gw.sort()
+    return sorted(ecu), sorted(gw), e2e_seen
+
+
+def _detection_fields(ecu, gw, e2e_seen, t0) -> dict:
     first = min([t for t, _ in ecu + gw], default=None)
-    detected_by = [w for _, w in ecu] + (
-        [f"E2E counts {' '.join(f'{k} x{v}' for k, v in e2e_seen.items())}"] if e2e_seen and kind != "camera" else [])
-    row.update(
+    by_ecu = [w for _, w in ecu] + (
+        [f"E2E counts {' '.join(f'{k} x{v}' for k, v in e2e_seen.items())}"] if e2e_seen else [])
+    return dict(
         ecu_detected=", ".join(f"{w} @{t:.3f}" for t, w in ecu) or None,
         ecu_e2e_counts=e2e_seen or None,
         gateway_detected=", ".join(f"{w} @{t:.3f}" for t, w in gw) or None,
-        detected=bool(ecu or gw or (e2e_seen and kind != "camera")),
-        detected_by=("ECU: " + "; ".join(detected_by) if detected_by else "")
-        + (" | " if detected_by and gw else "") + ("gateway: " + "; ".join(w for _, w in gw)
-                                                    if gw else ""),
+        detected=bool(ecu or gw or e2e_seen),
+        detected_by=("ECU: " + "; ".join(by_ecu) if by_ecu else "")
+        + (" | " if by_ecu and gw else "") + ("gateway: " + "; ".join(w for _, w in gw)
+                                              if gw else ""),
         detection_delay_s=round(first - t0, 3) if (first is not None and t0 is not None) else None,
     )
-    safe = _first(ch, "SYSTEM_STATE", {"DEGRADED", "FAULT"}, t0) if t0 is not None else None
-    row["safe_state"] = f"{safe[1]} @{safe[0]:.3f}" if safe else "OK (no reaction)"
+
+
+def _channel_fields(rep: dict) -> tuple[dict, list[str]]:
+    """Which channel braked, and the channels that braked before the gateway asked (a brake
+    command from invalid data)."""
     bc = rep.get("brake_channels") or {}
-    row["braked_by"] = bc.get("braked_by")
-    row["pwm_brake"] = bc.get("pwm_brake")
-    row["pwm_armed_t_s"] = (bc.get("pwm") or {}).get("first_armed_t_s")
-    row["peak_can_decel_mps2"] = (bc.get("can") or {}).get("peak_decel_mps2")
-    row["peak_pwm_decel_mps2"] = (bc.get("pwm") or {}).get("peak_decel_mps2")
-    # a channel that brakes before the gateway asked: a brake command from invalid data
     asked = bc.get("gateway_first_brake_command_t_s")
     early = [n for n in ("can", "pwm") if (bc.get(n) or {}).get("first_applied_t_s") is not None
              and (asked is None or bc[n]["first_applied_t_s"] < asked - 1e-9)]
-    row["unrequested_brake"] = ", ".join(early) or None
-    row["outcome"] = rep.get("outcome")
-    row["impact_speed_kmh"] = rep.get("impact_speed_kmh")
+    return {"braked_by": bc.get("braked_by"), "pwm_brake": bc.get("pwm_brake"),
+            "pwm_armed_t_s": (bc.get("pwm") or {}).get("first_armed_t_s"),
+            "peak_can_decel_mps2": (bc.get("can") or {}).get("peak_decel_mps2"),
+            "peak_pwm_decel_mps2": (bc.get("pwm") or {}).get("peak_decel_mps2"),
+            "unrequested_brake": ", ".join(early) or None}, early
+
+
+def fault_row(rep: dict, spec: str, kind: str) -> dict:
+    """The fault suite's columns of one run (module docstring)."""
+    from hil.faults import parse_fault
+
+    ch = rep.get("state_changes") or {}
+    t0 = _injection_s(rep, spec)
+    ecu, gw, e2e_seen = _detections(rep, ch, t0, kind)
+    row: dict = {"injected_t_s": t0, **_detection_fields(ecu, gw, e2e_seen, t0)}
+    safe = _first(ch, "SYSTEM_STATE", {"DEGRADED", "FAULT"}, t0) if t0 is not None else None
+    row["safe_state"] = f"{safe[1]} @{safe[0]:.3f}" if safe else "OK (no reaction)"
+    channels, early = _channel_fields(rep)
+    row.update(channels, outcome=rep.get("outcome"), impact_speed_kmh=rep.get("impact_speed_kmh"))
     if kind == "camera":
         f = parse_fault(spec)
         t1 = (f.at_s + f.duration_s) if f.duration_s else float("inf")
         false = _onsets(ch, f.at_s, t1)
         fcw = rep.get("first_warning_t_s")
-        warned = []
-        if fcw is not None:
-            warned.append(f"FCW @{fcw:.3f}")
+        warned = [f"FCW @{fcw:.3f}"] if fcw is not None else []
         if gw:
             warned.append(f"heartbeat {gw[0][1]} @{gw[0][0]:.3f}")
         row.update(false_brakes=len(false), driver_warned=", ".join(warned) or None)
         row["meets_target"] = bool(warned) and not false and not early
     else:
-        row["false_brakes"] = None
-        row["driver_warned"] = None
+        row.update(false_brakes=None, driver_warned=None)
         row["meets_target"] = row["detected"] and not rep.get("collision") and not early \
             and rep.get("outcome") == "avoided"
     return row

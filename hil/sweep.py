@@ -18,7 +18,8 @@ Suites (:data:`SUITES`):
   (24 runs), for tests and a quick look.
 * ``faults``: every fault kind of ``hil.faults.FAULTS`` at its levels on CCRs 20, CCRs 40 and
   CCRm 50 km/h x sensor seeds 1..3 (:mod:`hil.fault_suite`, 153 runs); run id
-  ``SCENARIO.CASE.sSEED``; also writes ``faults.csv``, ``faults.md`` and ``faults_summary.md``.
+  ``SCENARIO.CASE.sSEED``; writes ``faults.csv``, ``faults.md`` and ``faults_summary.md`` (no
+  summary.png).
   ``faults-mini``: 3 of its runs (tests).
 
 ``only`` keeps the runs whose id, or whose noise tag (``j5-d10-``), starts with one of the

@@ -5,7 +5,8 @@ Where this sits: the top of the bench. :func:`run` builds the bus (:mod:`hil.bus
 virtual and SocketCAN differ), the recorder and the nodes (:mod:`hil.nodes`, whose rates and
 order live in one table, ``hil.nodes.RATES``), and one :class:`hil.clock.Scheduler` steps them
 from due event to due event. The world integrates the ego at its fixed step (1 ms) between
-events with the deceleration the vehicle last read from the bus. Per run::
+events with the deceleration the vehicle last read from the bus, or the PWM brake module's if
+larger (:mod:`hil.pwm_brake`, ``--bench pwm_brake``), capped by the tyres. Per run::
 
     camera @30 fps --latency--> perception (PerceptionBackend -> Supervisor.update) --+
     gateway @10 ms (Supervisor.tick: requests, heartbeat)  ---------- CAN ------------+
@@ -23,8 +24,8 @@ and trace stamps are kernel time minus the start of the run.
 
 Order within one instant t: the order of ``hil.nodes.RATES`` (fault schedule; camera capture;
 perception of the frames whose latency has elapsed; gateway tick; second sender; delayed frames
-released; ECU tick; vehicle dynamics; bus read; sampler), then the world's outcome check and its
-step to the next tick.
+released; ECU tick; vehicle dynamics; bus read; PWM brake module; sampler), then the world's
+outcome check and its step to the next tick.
 
 When a run ends: ``after_contact_s`` after a contact; a false-activation case
 (``expect_brake=False``) otherwise at ``duration_s``. An AEB test (``expect_brake``) ends

@@ -3,7 +3,8 @@
 Where this sits: ground truth of the closed loop. :class:`World` integrates the ego vehicle at a
 fixed step (1 ms by default) and evaluates the target's scripted motion analytically; the sensor
 models (:mod:`hil.sensors`) observe it, and the ego's deceleration is whatever the brake ECU
-reports on the bus. :class:`VehicleNode` is the vehicle gateway on the CAN bus: it publishes
+reports on the bus (or, when larger, what the PWM line's brake module gives: the runner combines
+the two channels with :func:`hil.pwm_brake.combine` before :meth:`World.step`). :class:`VehicleNode` is the vehicle gateway on the CAN bus: it publishes
 ``VEHICLE_DYNAMICS`` every 10 ms (E2E Profile 2, packed by DBC signal name) and reads
 ``BRAKE_ECU_STATUS`` from its own bus object, so the loop is closed through CAN frames, not a
 function call.

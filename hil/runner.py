@@ -5,7 +5,8 @@ Where this sits: the top of the bench. :func:`run` builds the bus (:mod:`hil.bus
 virtual and SocketCAN differ), the recorder and the nodes (:mod:`hil.nodes`, whose rates and
 order live in one table, ``hil.nodes.RATES``), and one :class:`hil.clock.Scheduler` steps them
 from due event to due event. The world integrates the ego at its fixed step (1 ms) between
-events with the deceleration the vehicle last read from the bus. Per run::
+events with the deceleration the vehicle last read from the bus, or the PWM brake module's if
+larger (:mod:`hil.pwm_brake`, ``--bench pwm_brake``), capped by the tyres. Per run::
 
     camera @30 fps --latency--> perception (PerceptionBackend -> Supervisor.update) --+
     gateway @10 ms (Supervisor.tick: requests, heartbeat)  ---------- CAN ------------+
@@ -23,8 +24,8 @@ and trace stamps are kernel time minus the start of the run.
 
 Order within one instant t: the order of ``hil.nodes.RATES`` (fault schedule; camera capture;
 perception of the frames whose latency has elapsed; gateway tick; second sender; delayed frames
-released; ECU tick; vehicle dynamics; bus read; sampler), then the world's outcome check and its
-step to the next tick.
+released; ECU tick; vehicle dynamics; bus read; PWM brake module; sampler), then the world's
+outcome check and its step to the next tick.
 
 When a run ends: ``after_contact_s`` after a contact; a false-activation case
 (``expect_brake=False``) otherwise at ``duration_s``. An AEB test (``expect_brake``) ends
@@ -64,6 +65,7 @@ from hil.bus import BenchError, BusSpec, open_bench_bus, parse_bus
 from hil.clock import Pacer, Scheduler, SimClock
 from hil.attackers import Attacker
 from hil.faults import FaultPlan, RogueSender, TapBus
+from hil.pwm_brake import PWM_BRAKE_MODES, BrakeChannels, PwmBrakeModule, PwmBrakeParams
 from hil.report import build_report, write_plot
 from hil.scenarios import Scenario
 from hil.sensors import SensorConfig
@@ -115,6 +117,14 @@ class BenchConfig:
     # SecOC on the brake bus (hil.secoc_bench): the gateway, the ECU and the vehicle authenticate
     # their protected frames with the bench's TEST-ONLY key; files in OUT/secoc/
     secoc: bool = False
+    # the brake module on the gateway's PWM line, the second actuator (hil.pwm_brake):
+    # backup = applies only while the supervisor says the CAN path is degraded; both; none
+    pwm_brake: str = "backup"
+    pwm_brake_dead_time_s: float = 0.05  # the module's own dead time
+    pwm_brake_tau_s: float = 0.15  # its first-order lag
+    pwm_brake_min_duty_pct: float = 50.0  # below this duty the module brakes nothing
+    pwm_brake_max_decel_mps2: float = 10.0  # deceleration at 100 % duty (linear in the duty)
+    tyre_limit_mps2: float = 10.0  # ego: max(CAN, PWM) is capped here (= the ECU's saturation)
     sensor: SensorConfig = field(default_factory=SensorConfig)
 
     def __post_init__(self) -> None:
@@ -131,6 +141,16 @@ class BenchConfig:
                   "ecu_start_timeout_s", "realtime_max_lag_s", "realtime_sleep_min_s"):
             if not (math.isfinite(getattr(self, k)) and getattr(self, k) >= 0):
                 raise ValueError(f"{k} must be >= 0")
+        if self.pwm_brake not in PWM_BRAKE_MODES:
+            raise ValueError(f"pwm_brake must be one of {', '.join(PWM_BRAKE_MODES)}, "
+                             f"got '{self.pwm_brake}'")
+        self.pwm_brake_params()  # its range checks
+        if not (math.isfinite(self.tyre_limit_mps2) and 0 < self.tyre_limit_mps2 <= 20):
+            raise ValueError("tyre_limit_mps2 must lie in (0, 20] m/s^2")
+
+    def pwm_brake_params(self) -> PwmBrakeParams:
+        return PwmBrakeParams(self.pwm_brake_dead_time_s, self.pwm_brake_tau_s,
+                              self.pwm_brake_min_duty_pct, self.pwm_brake_max_decel_mps2)
 
 
 @dataclass(frozen=True, slots=True)
@@ -184,10 +204,14 @@ def run(opts: RunOptions) -> dict:
         b.dynamics = b.every(N.Vehicle(b.vehicle, b.world, opts.scenario.accel_pedal_pct))
         b.bus_read = N.BusRead(b.vehicle, b.recorder)
         sched.on_activity(b.bus_read)
+        b.pwm_brake = N.PwmBrake(b.brakes.module, b.supervisor, b.pwm, bench.pwm_brake) \
+            if b.brakes.module is not None else None
+        if b.pwm_brake is not None:  # the pin and the supervisor's decision, after each step
+            sched.on_activity(b.pwm_brake)
         if b.bus.realtime:  # other processes send on their own clock: read the sockets too
             b.every(b.bus_read, period="bench.socketcan_poll_s")
         b.sampler = b.every(N.Sampler(b.timeline, b.world, b.perception, b.events, b.bus_read,
-                                      b.pwm))
+                                      b.pwm, b.brakes))
         b.start()
         k_end = b.closed_loop()
         b.tail(k_end)
@@ -408,6 +432,9 @@ class _Bench:
                                          ["VEHICLE_DYNAMICS"])
         self.vehicle = VehicleNode(self.veh_bus, self.db, hold_s=self.bench.vehicle_hold_s,
                                    secoc=veh_secoc)
+        bench = self.bench
+        module = PwmBrakeModule(bench.pwm_brake_params()) if bench.pwm_brake != "none" else None
+        self.brakes = BrakeChannels(bench.pwm_brake, module, bench.tyre_limit_mps2)
         ev, rec = self.events, self.recorder
         rec.on_request = lambda t, sig: ev.on_request(t, sig, self.world)
         rec.on_status = ev.on_status
@@ -424,6 +451,7 @@ class _Bench:
     def closed_loop(self) -> int:
         """Every due instant, and the world between them; returns the last tick of the run."""
         sched, world, end, read = self.sched, self.world, self.end, self.bus_read
+        applied = self.brakes.applied
         dt = self.bench.step_s
         k = 0
         nxt = sched.next_due()
@@ -436,7 +464,8 @@ class _Bench:
                 nxt = sched.next_due()
             if end.decided(k * dt):
                 break
-            world.step(dt, read.decel_mps2)
+            # the ego brakes with both channels: max(CAN, PWM module), capped by the tyres
+            world.step(dt, applied(k * dt, read.decel_mps2, dt))
             k += 1
         self.clock.now = self.t_end = k * dt
         self.loop_wall_s = time.perf_counter() - (self.pacer.start if self.pacer is not None
@@ -505,6 +534,9 @@ class _Bench:
             report["attack"]["aeb_lost"] = bool(scn.expect_brake and report["collision"])
         if self.secoc is not None or self.attacker is not None:
             report["secoc"] = self.secoc_report()
+        report["brake_channels"] = self.brakes.report(
+            gateway_first_brake_t_s=next((t for t, d in self.pwm.trace if d > 0.0), None))
+        report["state_changes"] = self.events.changes_named(db)
         # a timed fault the run never reached, or @brake without a brake request
         report["faults_not_fired"] = opts.faults.not_fired(self.t_end, armed)
         report["realtime_slip_s"] = round(self.pacer.slipped_s, 4) if self.realtime else None

@@ -23,8 +23,13 @@ A case's ``kind`` says what is expected of it:
   heartbeat CAMERA_LOST / PERCEPTION_STALE) and no brake request that starts while the camera data
   is invalid (``false_brakes``: brake onsets inside the fault's window). An avoided collision is
   not expected: a blind AEB cannot brake.
-* ``attack`` (for later cases): like ``can``; a case with ``secoc_axis`` runs twice, with
-  ``--bench secoc=false`` and ``secoc=true`` (:data:`SECOC_BENCH_KEY`; the bench must have it).
+* ``attack`` (hil.attackers): runs twice, with ``--bench secoc=false`` and ``secoc=true``
+  (:data:`SECOC_BENCH_KEY`), on the CCR scenarios and on ``fa-following-2s`` (a car following at
+  50 km/h, where a forged brake is a false brake). The target: no false brake
+  (``attack.false_brake``), no lost AEB intervention (``attack.aeb_lost``), no channel braking
+  before the gateway asked, and the attack seen (by the ECU's diagnosis or its SecOC filter:
+  ``secoc.ecu_rejected``). Without SecOC the PWM backup, armed by the ECU's foreign-sender
+  diagnosis, is what keeps the AEB intervention; with SecOC the ECU rejects every attacker frame.
 
 Output, besides the sweep's results.jsonl / summary.json: ``faults.csv`` and ``faults.md``, one
 row per run (detected by whom and after how long from the injection, the safe state, the channel
@@ -36,6 +41,8 @@ import csv
 import io
 from dataclasses import dataclass
 from pathlib import Path
+
+from hil.attackers import ATTACK_FAULT_SPECS
 
 __all__ = ["FAULT_CASES", "FAULT_SUITES", "SCENARIOS", "SECOC_BENCH_KEY", "SEEDS", "FaultCase",
            "case_summary", "fault_row", "plan", "write_tables"]
@@ -49,6 +56,7 @@ class FaultCase:
     spec: str
     kind: str  # "can" | "ecu" | "camera" | "attack"
     secoc_axis: bool = False  # run with --bench secoc=false and =true
+    extra_scenarios: tuple[str, ...] = ()  # run on these besides the suite's scenarios
 
 
 #: the matrix; every fault kind of hil.faults.FAULTS appears (tests/test_hil_fault_suite.py)
@@ -70,8 +78,9 @@ FAULT_CASES: tuple[FaultCase, ...] = (
     FaultCase("ecu-silent", "ecu-silent:0.5", "ecu"),
     FaultCase("camera-freeze", "camera-freeze:2.0", "camera"),  # after the warning, before the brake
     FaultCase("detector-dropout", "detector-dropout:2.0:0.5", "camera"),
-    # attack cases (another branch's fault kinds), one line each, e.g.:
-    # FaultCase("forge-brake", "forge-brake", "attack", secoc_axis=True),
+    # the SecOC issue's attacks (hil.attackers.ATTACK_FAULT_SPECS), SecOC off and on
+    *(FaultCase(spec.partition(":")[0], spec, "attack", secoc_axis=True,
+                extra_scenarios=("fa-following-2s",)) for spec in ATTACK_FAULT_SPECS),
 )
 
 SCENARIOS = ("ccrs-20kmh-100pct", "ccrs-40kmh-100pct", "ccrm-50kmh-100pct")
@@ -108,9 +117,12 @@ def plan(name: str, bench_data: dict | None = None):
     names, scenarios, seeds = FAULT_SUITES[name]
     by_name = {s.name: s for s in euro_ncap_matrix()}
     specs = []
-    for sname in scenarios:
+    extra = tuple(x for c in cases(names) for x in c.extra_scenarios if x not in scenarios)
+    for sname in scenarios + tuple(dict.fromkeys(extra)):
         scn = by_name[sname]
         for c in cases(names):
+            if sname not in scenarios and sname not in c.extra_scenarios:
+                continue
             for secoc in ((False, True) if c.secoc_axis else (None,)):
                 for seed in seeds:
                     bench = {"sensor": {"seed": seed}}
@@ -261,6 +273,16 @@ def fault_row(rep: dict, spec: str, kind: str) -> dict:
             warned.append(f"heartbeat {gw[0][1]} @{gw[0][0]:.3f}")
         row.update(false_brakes=len(false), driver_warned=", ".join(warned) or None)
         row["meets_target"] = bool(warned) and not false and not early
+    elif kind == "attack":
+        att, sec = rep.get("attack") or {}, rep.get("secoc") or {}
+        rejected = sec.get("ecu_rejected") or 0
+        row.update(false_brakes=int(bool(att.get("false_brake"))), driver_warned=None,
+                   aeb_lost=bool(att.get("aeb_lost")), secoc_rejected=rejected)
+        fired = rep.get("faults_not_fired") != [spec]
+        row["detected"] = row["detected"] or rejected > 0
+        row["meets_target"] = (row["detected"] or not fired) and not att.get("false_brake") \
+            and not att.get("aeb_lost") and not early and rep.get("outcome") in (
+                "avoided", "no brake request")
     else:
         row.update(false_brakes=None, driver_warned=None)
         row["meets_target"] = row["detected"] and not rep.get("collision") and not early \
@@ -272,7 +294,8 @@ def fault_row(rep: dict, spec: str, kind: str) -> dict:
 TABLE_COLUMNS = ("run", "scenario", "fault_case", "fault", "fault_kind", "seed", "detected",
                  "detected_by", "detection_delay_s", "safe_state", "braked_by", "pwm_armed_t_s",
                  "peak_can_decel_mps2", "peak_pwm_decel_mps2", "outcome", "impact_speed_kmh",
-                 "unrequested_brake", "false_brakes", "driver_warned", "meets_target")
+                 "unrequested_brake", "false_brakes", "driver_warned", "secoc", "secoc_rejected",
+                 "aeb_lost", "meets_target")
 
 
 def case_summary(rows: list[dict]) -> list[dict]:

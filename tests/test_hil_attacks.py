@@ -26,11 +26,12 @@ ECU_FIELDS = ("outcome", "collision", "ecu_states_seen", "ecu_counters", "ecu_re
               "max_actual_decel_mps2", "ego_final_speed_kmh", "sim_time_s")
 
 
-def _run(tmp, case, faults=(), secoc=False, tag=""):
+def _run(tmp, case, faults=(), secoc=False, tag="", pwm_brake="backup"):
     name, sets = case
-    out = tmp / f"{name}-{'-'.join(faults) or 'none'}-{secoc}{tag}"
+    out = tmp / f"{name}-{'-'.join(faults) or 'none'}-{secoc}-{pwm_brake}{tag}"
     return run(RunOptions(apply_overrides(get_scenario(name), sets), out, plot=False,
-                          faults=parse_faults(list(faults)), bench=BenchConfig(secoc=secoc)))
+                          faults=parse_faults(list(faults)),
+                          bench=BenchConfig(secoc=secoc, pwm_brake=pwm_brake)))
 
 
 @pytest.fixture(scope="module")
@@ -101,7 +102,7 @@ def test_secoc_bench_changes_nothing_the_car_does_and_authenticates_every_frame(
 
 
 def test_secoc_bench_reruns_are_byte_identical(tmp_path):
-    out = tmp_path / "fa-following-2s-none-Truea"
+    out = tmp_path / "fa-following-2s-none-True-backupa"
     a = _run(tmp_path, FA, secoc=True, tag="a")
     first = (out / "trace.log").read_bytes()
     b = _run(tmp_path, FA, secoc=True, tag="a")  # same directory: old freshness stores removed
@@ -144,9 +145,16 @@ def test_forge_brake_brakes_a_following_car_without_secoc_not_with_it(baseline, 
 
 @pytest.mark.parametrize("spec", ["forge-kickdown:3@0.5", "forge-release", "replay", "flood"])
 def test_attack_loses_aeb_without_secoc_not_with_it(spec, baseline, tmp_path):
-    off = _run(tmp_path, CCRS, [spec])
+    # the CAN channel alone is talked out of braking: collision
+    off = _run(tmp_path, CCRS, [spec], pwm_brake="none")
     assert off["attack"]["aeb_lost"] and off["collision"]
     assert baseline[("ccrs", False)]["outcome"] == "avoided"
+    # with the PWM backup the ECU's foreign-sender diagnosis degrades the CAN path and the PWM
+    # brake module stops the car: the attack is detected, AEB is not lost (defence in depth)
+    backup = _run(tmp_path, CCRS, [spec])
+    assert backup["outcome"] == "avoided" and not backup["attack"]["aeb_lost"]
+    assert backup["brake_channels"]["braked_by"] == "pwm"
+    assert backup["state_changes"]["DTC"][-1][1].startswith("FOREIGN_")
     on = _run(tmp_path, CCRS, [spec], secoc=True)
     _assert_nothing_changed(on, baseline[("ccrs", True)])
     assert on["outcome"] == "avoided"

@@ -26,15 +26,38 @@ def test_every_fault_kind_is_in_the_matrix_at_the_issue_levels():
 
 def test_plan_is_cases_x_scenarios_x_seeds_and_only_selects_a_case():
     specs = plan("faults")
-    assert len(specs) == len(fs.FAULT_CASES) * 3 * 3
+    plain = [c for c in fs.FAULT_CASES if not c.secoc_axis]
+    attacks = [c for c in fs.FAULT_CASES if c.secoc_axis]
+    # attacks: SecOC off and on, on the three CCR scenarios and fa-following-2s
+    assert len(attacks) == 5 and all(c.extra_scenarios == ("fa-following-2s",) for c in attacks)
+    assert len(specs) == len(plain) * 3 * 3 + len(attacks) * 4 * 2 * 3
     assert len({s.run_id for s in specs}) == len(specs)
-    assert {s.scenario.name for s in specs} == set(fs.SCENARIOS)
+    assert {s.scenario.name for s in specs} == set(fs.SCENARIOS) | {"fa-following-2s"}
+    assert {s.tags["fault_case"] for s in specs if s.scenario.name == "fa-following-2s"} == \
+        {c.case for c in attacks}
     s = specs[0]
     assert s.faults == (fs.FAULT_CASES[0].spec,) and s.bench == {"sensor": {"seed": 1}}
     only = select_only("faults", specs, ["ecu-silent"])
     assert len(only) == 9 and all(x.tags["fault_case"] == "ecu-silent" for x in only)
     with pytest.raises(UserError, match="fault cases such as ecu-silent"):
         select_only("faults", specs, ["no-such-case"])
+
+
+def test_an_attack_row_meets_the_target_only_without_false_brake_or_lost_aeb():
+    base = {"state_changes": {}, "faults_not_fired": [], "outcome": "avoided",
+            "brake_channels": {"gateway_first_brake_command_t_s": 2.0,
+                               "can": {"first_applied_t_s": 2.05}}}
+    ok = dict(base, attack={"false_brake": False, "aeb_lost": False},
+              secoc={"ecu_rejected": 40})
+    row = fs.fault_row(ok, "flood", "attack")
+    assert row["detected"] and row["secoc_rejected"] == 40 and row["meets_target"]
+    lost = dict(base, outcome="collision", collision=True,
+                attack={"false_brake": False, "aeb_lost": True}, secoc={"ecu_rejected": 40})
+    assert not fs.fault_row(lost, "flood", "attack")["meets_target"]
+    fa = dict(base, outcome="false activation", attack={"false_brake": True, "aeb_lost": False})
+    assert not fs.fault_row(fa, "forge-brake:3", "attack")["meets_target"]
+    unseen = dict(base, attack={"false_brake": False, "aeb_lost": False})
+    assert not fs.fault_row(unseen, "flood", "attack")["detected"]
 
 
 def test_a_secoc_axis_case_runs_plain_and_with_secoc(monkeypatch):

@@ -83,7 +83,7 @@ def xyxy_to_xyah(b: np.ndarray) -> np.ndarray:
 def xyah_to_xyxy(m: np.ndarray) -> np.ndarray:
     """(N, >= 4) states or measurements -> (N, 4) boxes. The height is at least 1 px and the
     aspect at least 1e-3: a filter can extrapolate a shrinking box below zero while coasting."""
-    m = np.asarray(m, dtype=float).reshape(len(m), -1)
+    m = np.atleast_2d(np.asarray(m, dtype=float))
     h = np.maximum(m[:, 3], 1.0)
     w = np.maximum(m[:, 2], 1e-3) * h
     cx, cy = m[:, 0], m[:, 1]

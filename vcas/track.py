@@ -242,7 +242,10 @@ class DeepSortTracker:
             xyxy[:, 0::2] = np.clip(xyxy[:, 0::2], 0, w)
             xyxy[:, 1::2] = np.clip(xyxy[:, 1::2], 0, h)
         keep &= (xyxy[:, 2] - xyxy[:, 0] > 0.5) & (xyxy[:, 3] - xyxy[:, 1] >= self.config.min_box_height_px)
-        self.dropped_detections += int((~keep).sum())
+        dropped = int((~keep).sum())
+        if not dropped and frame is None:  # nothing clipped, nothing dropped: the same rows
+            return dets
+        self.dropped_detections += dropped
         return Detections(xyxy[keep], dets.score[keep], dets.class_id[keep], dets.class_name[keep],
                           cam[keep], dets.timestamp_s, dets.frame_index)
 
@@ -358,15 +361,16 @@ class DeepSortTracker:
             return [], list(track_idx), list(det_idx)
         c = np.where(np.isfinite(cost) & (cost <= max_cost), cost, max_cost + 1e-5)
         c = np.minimum(c, _INFTY)
-        rows, cols = linear_sum_assignment(c)
-        matches, mt, md = [], set(), set()
-        for r, col in zip(rows.tolist(), cols.tolist()):
-            if c[r, col] <= max_cost:
-                matches.append((track_idx[r], det_idx[col]))
-                mt.add(r)
-                md.add(col)
-        return (matches, [t for k, t in enumerate(track_idx) if k not in mt],
-                [d for k, d in enumerate(det_idx) if k not in md])
+        rows, cols = linear_sum_assignment(c)  # rows ascending
+        ok = c[rows, cols] <= max_cost
+        rows, cols = rows[ok], cols[ok]
+        t_idx, d_idx = np.asarray(track_idx), np.asarray(det_idx)
+        matches = list(zip(t_idx[rows].tolist(), d_idx[cols].tolist()))
+        free_t = np.ones(len(track_idx), bool)
+        free_t[rows] = False
+        free_d = np.ones(len(det_idx), bool)
+        free_d[cols] = False
+        return matches, t_idx[free_t].tolist(), d_idx[free_d].tolist()
 
     def _match(self, dets: Detections, z: np.ndarray, feats: np.ndarray | None):
         cfg = self.config

@@ -128,7 +128,9 @@ class _BatchKalman:
 
     Model: 2 states (position, rate; white acceleration) or 3 states (position, rate, accel;
     white jerk). All rows predict with the same dt (one stitched frame, one timestamp); each row
-    may have its own process-noise scale and measurement variance.
+    may have its own process-noise scale and measurement variance. ``rows`` is an index array or
+    a slice (a slice of all rows in use reads and writes in place, without a gather and a scatter;
+    each row's result is the same either way).
     """
 
     def __init__(self, dim: int) -> None:
@@ -137,6 +139,7 @@ class _BatchKalman:
         self.dim = dim
         self.x = np.zeros((0, dim))
         self.P = np.zeros((0, dim, dim))
+        self._fq_of: tuple = (None, None, None)  # (dt, F, Q) of the last predict
 
     def resize(self, n: int) -> None:
         if n > len(self.x):
@@ -144,6 +147,8 @@ class _BatchKalman:
             self.P = np.concatenate([self.P, np.repeat(np.eye(self.dim)[None], n - len(self.P), 0)])
 
     def _fq(self, dt: float) -> tuple[np.ndarray, np.ndarray]:
+        if self._fq_of[0] == dt:  # one stitched frame after another: the same step
+            return self._fq_of[1], self._fq_of[2]
         if self.dim == 2:
             F = np.array([[1.0, dt], [0.0, 1.0]])
             Q = np.array([[dt ** 3 / 3, dt ** 2 / 2], [dt ** 2 / 2, dt]])
@@ -152,27 +157,25 @@ class _BatchKalman:
             Q = np.array([[dt ** 5 / 20, dt ** 4 / 8, dt ** 3 / 6],
                           [dt ** 4 / 8, dt ** 3 / 3, dt ** 2 / 2],
                           [dt ** 3 / 6, dt ** 2 / 2, dt]])
+        self._fq_of = (dt, F, Q)
         return F, Q
 
     def init(self, rows: np.ndarray, z: np.ndarray, var_z: np.ndarray, init_std: Sequence) -> None:
         self.x[rows] = 0.0
         self.x[rows, 0] = z
-        P = np.zeros((len(rows), self.dim, self.dim))
+        P = np.zeros((len(z), self.dim, self.dim))
         P[:, 0, 0] = var_z
         for i, s in enumerate(init_std, start=1):
             P[:, i, i] = np.asarray(s, dtype=float) ** 2
         self.P[rows] = P
 
-    def predict(self, rows: np.ndarray, dt: float, q_scale: np.ndarray) -> None:
-        if len(rows) == 0:
-            return
+    def predict(self, rows, dt: float, q_scale) -> None:
+        """``q_scale``: the process-noise scale, one number for all rows or (m, 1, 1)."""
         F, Q = self._fq(dt)
         self.x[rows] = self.x[rows] @ F.T
-        self.P[rows] = F @ self.P[rows] @ F.T + q_scale[:, None, None] * Q
+        self.P[rows] = F @ self.P[rows] @ F.T + q_scale * Q
 
-    def update(self, rows: np.ndarray, z: np.ndarray, var_z: np.ndarray) -> None:
-        if len(rows) == 0:
-            return
+    def update(self, rows, z: np.ndarray, var_z: np.ndarray) -> None:
         P = self.P[rows]
         x = self.x[rows]
         S = P[:, 0, 0] + var_z
@@ -216,12 +219,40 @@ class MotionEstimates:
             arr.flags.writeable = False
             object.__setattr__(self, f.name, arr)
 
+    @classmethod
+    def _of_own_arrays(cls, *arrays: np.ndarray) -> "MotionEstimates":
+        """The estimator's constructor: ``arrays`` (every field, in order) were made for this
+        result and are referenced nowhere else (1-D, float64, track_ids int64, one length), so
+        they are made read-only in place instead of copied."""
+        obj = object.__new__(cls)
+        for name, arr in zip(_ESTIMATE_FIELDS, arrays):
+            arr.flags.writeable = False
+            object.__setattr__(obj, name, arr)
+        return obj
+
     def __len__(self) -> int:
         return len(self.track_ids)
 
 
+_ESTIMATE_FIELDS = tuple(f.name for f in dataclasses.fields(MotionEstimates))
+
+
 def _nan(n: int) -> np.ndarray:
     return np.full(n, np.nan)
+
+
+def _rows(mask: np.ndarray):
+    """The rows where ``mask`` holds: a slice when that is all of them (in-place views)."""
+    return slice(0, len(mask)) if mask.all() else np.flatnonzero(mask)
+
+
+#: per-track state arrays: name, fill of a fresh row, trailing shape, dtype
+_STATE = (("_n_range", 0, (), np.int64), ("_n_scale", 0, (2,), np.int64),
+          ("_size0", np.nan, (2,), float), ("_lateral", np.nan, (), float),
+          ("_t_meas", -np.inf, (), float), ("_t_meas_r", -np.inf, (), float),
+          ("_last_c", np.nan, (2,), float), ("_last_frame", -1, (), np.int64),
+          ("_speed_last", np.nan, (), float), ("_speeds", np.nan, ("q",), float),
+          ("_n_speeds", 0, (), np.int64))
 
 
 class MotionEstimator:
@@ -229,14 +260,19 @@ class MotionEstimator:
     tracks of that frame; tracks that are not passed any more are forgotten.
 
     ``fps_hz`` is the paper's time_const (Eq. 2); filters use the real timestamps.
+
+    State row i belongs to the i-th track id of the last update (the rows are kept in the order
+    the ids come in, so that a frame with the same tracks as the last one, the common case, works
+    on whole-array views); the two scale filters of row i are rows 2 i (width) and 2 i + 1
+    (height) of their batch.
     """
 
     def __init__(self, rig: RigCalibration, fps_hz: float, config: MotionConfig = MotionConfig()):
         self.rig = rig
         self.fps_hz = check_frame_rate(fps_hz, "fps_hz")
         self.config = config
-        self._row: dict[int, int] = {}
-        self._free: list[int] = []
+        self._ids = np.zeros(0, np.int64)  # track id of each row in use
+        self._ids_key = self._ids.tobytes()
         self._cap = 0
         self._range = _BatchKalman(3)
         # the two scale filters (eta of the box width, of its height) share one batch:
@@ -248,57 +284,74 @@ class MotionEstimator:
         self._width_cache: dict[str, float] = {}
 
     # -- row bookkeeping -------------------------------------------------------------------
+    @property
+    def _row(self) -> dict[int, int]:
+        """Track id -> state row."""
+        return {tid: r for r, tid in enumerate(self._ids.tolist())}
+
     def _alloc(self, cap: int) -> None:
         old = self._cap
         if cap <= old:
             return
-        specs = (("_n_range", 0, (), np.int64), ("_n_scale", 0, (2,), np.int64),
-                 ("_size0", np.nan, (2,), float), ("_lateral", np.nan, (), float),
-                 ("_t_meas", -np.inf, (), float), ("_t_meas_r", -np.inf, (), float),
-                 ("_last_c", np.nan, (2,), float), ("_last_frame", -1, (), np.int64),
-                 ("_speed_last", np.nan, (), float),
-                 ("_speeds", np.nan, (self.config.paper_queue_len,), float),
-                 ("_n_speeds", 0, (), np.int64))
-        for name, fill, tail, dtype in specs:
+        for name, fill, tail, dtype in _STATE:
+            tail = tuple(self.config.paper_queue_len if t == "q" else t for t in tail)
             new = np.full((cap, *tail), fill, dtype=dtype)
             if old:
                 new[:old] = getattr(self, name)
             setattr(self, name, new)
         self._range.resize(cap)
         self._scale.resize(2 * cap)
-        self._free.extend(range(cap - 1, old - 1, -1))
         self._cap = cap
 
-    def _rows_for(self, ids: np.ndarray) -> np.ndarray:
-        rows = np.empty(len(ids), dtype=np.int64)
-        for i, tid in enumerate(ids.tolist()):
-            r = self._row.get(tid)
-            if r is None:
-                if not self._free:
-                    self._alloc(self._cap * 2)
-                r = self._free.pop()
-                self._row[tid] = r
-                self._reset_row(r)
-            rows[i] = r
-        return rows
+    def _reorder(self, src: np.ndarray) -> None:
+        """Row i becomes the old row ``src[i]``; ``src[i] < 0``: a new track, its row reset. Rows
+        from ``len(src)`` on are free."""
+        n = len(src)
+        if n > self._cap:
+            self._alloc(max(n, 2 * self._cap))
+        new = src < 0
+        k = n - int(new.sum())
+        if not (src[:k] == np.arange(k)).all():  # not just tracks appended: move the kept rows
+            take = np.where(new, 0, src)  # any row for a new track: it is reset below
+            for name, _, _, _ in _STATE:
+                a = getattr(self, name)
+                a[:n] = a[take]
+            take2 = (2 * take[:, None] + _J2).ravel()
+            for kf, t in ((self._range, take), (self._scale, take2)):
+                kf.x[:len(t)] = kf.x[t]
+                kf.P[:len(t)] = kf.P[t]
+        rows = np.flatnonzero(new)
+        if len(rows):
+            for name, fill, _, _ in _STATE:
+                getattr(self, name)[rows] = fill
+            rows2 = (2 * rows[:, None] + _J2).ravel()
+            for kf, r in ((self._range, rows), (self._scale, rows2)):
+                kf.x[r] = 0.0
+                kf.P[r] = np.eye(kf.dim)
 
-    def _reset_row(self, r: int) -> None:
-        self._n_range[r] = 0
-        self._n_scale[r] = 0
-        self._size0[r] = np.nan
-        self._lateral[r] = np.nan
-        self._t_meas[r] = -np.inf
-        self._t_meas_r[r] = -np.inf
-        self._last_c[r] = np.nan
-        self._last_frame[r] = -1
-        self._speed_last[r] = np.nan
-        self._speeds[r] = np.nan
-        self._n_speeds[r] = 0
+    def _align(self, ids: np.ndarray) -> None:
+        """Rows in the order of ``ids``: old tracks keep their state, new ones start afresh,
+        the others are forgotten."""
+        key = ids.tobytes()
+        if key == self._ids_key:
+            return
+        lst = ids.tolist()
+        if len(set(lst)) != len(lst):
+            raise ValueError("motion update: track ids must be unique within a frame")
+        pos = {tid: r for r, tid in enumerate(self._ids.tolist())}
+        self._reorder(np.array([pos.get(tid, -1) for tid in lst], dtype=np.int64))
+        self._ids = ids.copy()
+        self._ids_key = key
 
     def forget_except(self, keep_ids) -> None:
         keep = set(int(i) for i in keep_ids)
-        for tid in [t for t in self._row if t not in keep]:
-            self._free.append(self._row.pop(tid))
+        old = self._ids.tolist()
+        if all(tid in keep for tid in old):
+            return
+        src = np.array([r for r, tid in enumerate(old) if tid in keep], dtype=np.int64)
+        self._reorder(src)
+        self._ids = self._ids[src]
+        self._ids_key = self._ids.tobytes()
 
     def reset(self) -> None:
         self.forget_except(())
@@ -335,7 +388,8 @@ class MotionEstimator:
         """One frame. ``xyxy_tile`` are boxes in their camera's TILE pixels; ``measured[i]`` says
         whether track i was matched to a detection this frame (coasting tracks only predict).
         ``tile_sizes_wh[c]`` is camera c's tile size (defaults to the calibration's); ``rig``
-        overrides the calibration for this frame (the same cameras rescaled to the tiles)."""
+        overrides the calibration for this frame (the same cameras rescaled to the tiles).
+        Track ids must be unique within a frame (ValueError)."""
         cfg = self.config
         rig = self.rig if rig is None else rig
         ids = np.asarray(track_ids, dtype=np.int64).reshape(-1)
@@ -351,18 +405,22 @@ class MotionEstimator:
         dt = None if self._t_last is None else timestamp_s - self._t_last
         if dt is not None and dt <= 0:
             raise ValueError(f"timestamps must increase (got dt = {dt:.6g} s)")
+        self._align(ids)  # row i is track i from here on
         self._t_last = timestamp_s
-        self.forget_except(ids.tolist())
-        rows = self._rows_for(ids)
+        if n == 0:
+            return MotionEstimates(*([ids] + [_nan(0)] * 13))
+        n_scale = self._n_scale[:n].reshape(-1)  # (2 n,) view: scale filter row 2 i + j
 
         # 1. predict every filter that already holds a state
         if dt is not None:
-            live_r = rows[self._n_range[rows] > 0]
-            self._range.predict(live_r, dt, np.full(len(live_r), cfg.range_jerk_psd_m2ps5))
-            srows = (2 * rows[:, None] + _J2).ravel()
-            live_s = srows[self._n_scale.reshape(-1)[srows] > 0]
-            eta = self._scale.x[live_s, 0]
-            self._scale.predict(live_s, dt, cfg.scale_accel_psd_per_s3 * eta * eta)
+            live = self._n_range[:n] > 0
+            if live.any():
+                self._range.predict(_rows(live), dt, cfg.range_jerk_psd_m2ps5)
+            live = n_scale > 0
+            if live.any():
+                rows = _rows(live)
+                eta = self._scale.x[rows, 0]
+                self._scale.predict(rows, dt, (cfg.scale_accel_psd_per_s3 * eta * eta)[:, None, None])
 
         # 2. measurements of the matched tracks
         h = boxes[:, 3] - boxes[:, 1]
@@ -377,10 +435,9 @@ class MotionEstimator:
         height_ok = good.copy()
         wc = self._width_cache
         widths = np.array([wc[c] if c in wc else self._class_width(c) for c in names.tolist()],
-                          dtype=float) if n else _nan(0)
+                          dtype=float)
         P = self._rig_params(rig, tile_sizes_wh)
-        valid_cam = (cams >= 0) & (cams < P["n"])
-        good &= valid_cam
+        good &= (cams >= 0) & (cams < P["n"])
         if good.any():
             # all cameras at once: per-row camera parameters, one vectorised pass
             sel = np.flatnonzero(good)
@@ -430,124 +487,134 @@ class MotionEstimator:
 
         # 3. range filter (3-state) update / init
         has_r = np.isfinite(r_meas) & np.isfinite(r_sig)
-        new = has_r & (self._n_range[rows] == 0)
+        n_range = self._n_range[:n]
+        new = has_r & (n_range == 0)
         old = has_r & ~new
         if new.any():
-            self._range.init(rows[new], r_meas[new], r_sig[new] ** 2,
+            self._range.init(np.flatnonzero(new), r_meas[new], r_sig[new] ** 2,
                              (cfg.range_init_speed_std_mps, cfg.range_init_accel_std_mps2))
         if old.any():
-            self._range.update(rows[old], r_meas[old], r_sig[old] ** 2)
-        self._n_range[rows[has_r]] += 1
-        self._lateral[rows[has_r]] = y_meas[has_r]
-        self._t_meas_r[rows[has_r]] = timestamp_s
+            rows = _rows(old)
+            self._range.update(rows, r_meas[rows], r_sig[rows] ** 2)
+        n_range[has_r] += 1
+        self._lateral[:n][has_r] = y_meas[has_r]
+        self._t_meas_r[:n][has_r] = timestamp_s
 
         # 4. scale filters on eta = size_0 / size (proportional to range, no calibration needed),
         # one on the box width and one on its height, each fed only while that side is whole
         sizes = np.stack([w, h], axis=1).ravel()  # (2 n,): width, height of each track
         ok = np.stack([width_ok, height_ok], axis=1).ravel() & (sizes > 0)
-        r_s = (2 * rows[:, None] + _J2).ravel()[ok]
-        size = sizes[ok]
-        n_flat = self._n_scale.reshape(-1)
-        s0_flat = self._size0.reshape(-1)
-        first = n_flat[r_s] == 0
-        s0_flat[r_s[first]] = size[first]
-        eta = s0_flat[r_s] / size
-        # relative size error from box jitter: sigma_eta / eta = sigma_size / size
-        var_eta = (eta * cfg.box_width_std_px / size) ** 2
-        if first.any():
-            self._scale.init(r_s[first], eta[first], var_eta[first], (cfg.scale_init_rate_std_per_s,))
-        if (~first).any():
-            self._scale.update(r_s[~first], eta[~first], var_eta[~first])
-        n_flat[r_s] += 1
-        self._t_meas[rows[good]] = timestamp_s
+        if ok.any():
+            s0 = self._size0[:n].reshape(-1)  # (2 n,) view
+            r_s = _rows(ok)
+            size = sizes[r_s]
+            first = n_scale[r_s] == 0
+            if first.any():  # filters to start: on row indices
+                r_s = np.flatnonzero(ok)
+                s0[r_s[first]] = size[first]
+            eta = s0[r_s] / size
+            # relative size error from box jitter: sigma_eta / eta = sigma_size / size
+            var_eta = (eta * cfg.box_width_std_px / size) ** 2
+            if first.any():
+                self._scale.init(r_s[first], eta[first], var_eta[first],
+                                 (cfg.scale_init_rate_std_per_s,))
+                rest = ~first
+                if rest.any():
+                    self._scale.update(r_s[rest], eta[rest], var_eta[rest])
+            else:
+                self._scale.update(r_s, eta, var_eta)
+            n_scale[r_s] += 1
+        self._t_meas[:n][good] = timestamp_s
 
         # 5. the paper's speed (Eq. 1, 2) from the track box centre, per frame elapsed
-        cx = (boxes[:, 0] + boxes[:, 2]) / 2
-        cy = (boxes[:, 1] + boxes[:, 3]) / 2
-        m_rows = rows[meas]
+        m_rows = _rows(meas)
+        bm = boxes[m_rows]
+        cx = (bm[:, 0] + bm[:, 2]) / 2
+        cy = (bm[:, 1] + bm[:, 3]) / 2
         last = self._last_c[m_rows]
         has_last = np.isfinite(last).all(axis=1)
         frames = np.maximum(frame_index - self._last_frame[m_rows], 1)
-        d = pixel_displacement_px(last[:, 0], last[:, 1], cx[meas], cy[meas]) / frames
-        v = paper_speed_kmh(d, cfg.paper_ppm_px_per_m, time_const_fps=self.fps_hz)
-        vr = m_rows[has_last]
-        if len(vr):
-            self._speeds[vr] = np.roll(self._speeds[vr], -1, axis=1)
-            self._speeds[vr, -1] = v[has_last]
+        # Eq. 1 (pixel_displacement_px) per frame elapsed, Eq. 2 (paper_speed_kmh), inlined
+        d = np.hypot(cx - last[:, 0], cy - last[:, 1]) / frames
+        v = d / cfg.paper_ppm_px_per_m * self.fps_hz * 3.6
+        if has_last.any():
+            if has_last.all():
+                vr, vv = m_rows, v
+            else:
+                vr, vv = np.flatnonzero(meas)[has_last], v[has_last]
+            sp = self._speeds
+            sp[vr, :-1] = sp[vr, 1:]  # the queue moves on by one
+            sp[vr, -1] = vv
             self._n_speeds[vr] += 1
-            self._speed_last[vr] = v[has_last]
-        self._last_c[m_rows, 0] = cx[meas]
-        self._last_c[m_rows, 1] = cy[meas]
+            self._speed_last[vr] = vv
+        self._last_c[m_rows, 0] = cx
+        self._last_c[m_rows, 1] = cy
         self._last_frame[m_rows] = frame_index
-        return self._estimates(ids, rows)
+        return self._estimates(ids)
 
-    def _estimates(self, ids: np.ndarray, rows: np.ndarray) -> MotionEstimates:
+    def _estimates(self, ids: np.ndarray) -> MotionEstimates:
         cfg = self.config
         n = len(ids)
-        if n == 0:
-            return MotionEstimates(*([ids] + [_nan(0)] * 13))
         q = cfg.paper_queue_len
         half = q // 2
-        sp = self._speeds[rows]
-        rel = ((sp[:, half:].mean(axis=1) - sp[:, :half].mean(axis=1)) / (20.0 * cfg.paper_beta)
-               * np.where(self._n_speeds[rows] >= q, 1.0, np.nan))
+        means = np.add.reduce(self._speeds[:n].reshape(n, 2, half), axis=2) / half
+        rel = ((means[:, 1] - means[:, 0]) / (20.0 * cfg.paper_beta)
+               * np.where(self._n_speeds[:n] >= q, 1.0, np.nan))
 
         # NaN masks (multiplying by them is cheaper than np.where per quantity). A track not
         # measured for max_coast_s reports no rates: its filters only extrapolate.
         t_now = self._t_last
-        fresh_r = (t_now - self._t_meas_r[rows]) <= cfg.max_coast_s
-        n_r = self._n_range[rows]
+        fresh_r = (t_now - self._t_meas_r[:n]) <= cfg.max_coast_s
+        n_r = self._n_range[:n]
         m_r = np.where((n_r > 0) & fresh_r, 1.0, np.nan)
         m_rr = np.where((n_r >= cfg.min_updates) & fresh_r, 1.0, np.nan)
-        xr = self._range.x[rows]
-        dr = np.abs(self._range.P[rows][:, _DIAG3, _DIAG3])  # (n, 3) variances
+        xr = self._range.x[:n]
+        dr = np.abs(np.diagonal(self._range.P[:n], axis1=1, axis2=2))  # (n, 3) variances
+        sd = np.sqrt(dr[:, 0::2])
         r = xr[:, 0] * m_r
-        r_std = np.sqrt(dr[:, 0]) * m_r
-        vc = -xr[:, 1] * m_rr
-        ac = -xr[:, 2] * m_rr
-        ac_std = np.sqrt(dr[:, 2]) * m_rr
+        r_std = sd[:, 0] * m_r
+        vc_ac = -xr[:, 1:] * m_rr[:, None]
+        vc = vc_ac[:, 0]
+        ac_std = sd[:, 1] * m_rr
         rpos = np.maximum(r, 0.5)  # >= 0.5 m or NaN: no division by zero
-        rho_r = vc / rpos
-        var_r = dr[:, 1] / rpos ** 2 + vc * vc * dr[:, 0] / rpos ** 4
+        # fused rates, rows: range, width scale, height scale
+        vals = np.empty((3, n))
+        var = np.empty((3, n))
+        np.divide(vc, rpos, out=vals[0])
+        var[0] = dr[:, 1] / rpos ** 2 + vc * vc * dr[:, 0] / rpos ** 4
 
         # both scale filters at once: (2, n)
-        fresh = (t_now - self._t_meas[rows]) <= cfg.max_coast_s
-        m_s = np.where((self._n_scale[rows].T >= cfg.min_updates) & fresh[None, :], 1.0, np.nan)
-        srows = (_J2[:, None] + 2 * rows[None, :]).ravel()  # width rows, then height rows
-        xs = self._scale.x[srows].reshape(2, n, 2)
-        ds = np.abs(self._scale.P[srows][:, _DIAG2, _DIAG2]).reshape(2, n, 2)
+        fresh = (t_now - self._t_meas[:n]) <= cfg.max_coast_s
+        m_s = np.where((self._n_scale[:n].T >= cfg.min_updates) & fresh[None, :], 1.0, np.nan)
+        xs = self._scale.x[:2 * n].reshape(n, 2, 2).transpose(1, 0, 2)
+        ds = np.abs(np.diagonal(self._scale.P[:2 * n], axis1=1, axis2=2)).reshape(n, 2, 2) \
+            .transpose(1, 0, 2)
         eta = np.maximum(xs[..., 0], 1e-3)
-        rho_sc = -xs[..., 1] / eta * m_s
-        var_sc = ds[..., 1] / eta ** 2 + xs[..., 1] ** 2 * ds[..., 0] / eta ** 4
+        np.multiply(-xs[..., 1] / eta, m_s, out=vals[1:])
+        var[1:] = ds[..., 1] / eta ** 2 + xs[..., 1] ** 2 * ds[..., 0] / eta ** 4
 
-        rho_s, _ = _fuse_rows(rho_sc, var_sc)
-        rho, rho_std = _fuse_rows(np.vstack([rho_r[None, :], rho_sc]),
-                                  np.vstack([var_r[None, :], var_sc]))
-        thr = cfg.min_closing_rate_per_s
+        # inverse-variance fusion (ignoring NaN rates; the variances are finite): the scale
+        # cues alone and all three, each sum in the order of a sum over the rows
+        okv = np.isfinite(vals) & (var > 0)
+        wt = np.where(okv, 1.0 / np.where(okv, var, 1.0), 0.0)
+        wv = wt * np.where(okv, vals, 0.0)
+        wsum = np.empty((2, n))  # all three, scale alone
+        num = np.empty((2, n))
+        np.add(wt[0] + wt[1], wt[2], out=wsum[0])
+        np.add(wt[1], wt[2], out=wsum[1])
+        np.add(wv[0] + wv[1], wv[2], out=num[0])
+        np.add(wv[1], wv[2], out=num[1])
+        pos_w = wsum > 0
+        inv = np.where(pos_w, 1.0 / np.where(pos_w, wsum, 1.0), np.nan)
+        rates = np.empty((3, n))  # fused, scale alone, range alone
+        np.multiply(num, inv, out=rates[:2])
+        rates[2] = vals[0]
+        closing = rates > cfg.min_closing_rate_per_s
+        ttc = np.where(closing, 1.0 / np.where(closing, rates, 1.0), np.nan)
+        return MotionEstimates._of_own_arrays(
+            ids.copy(), self._speed_last[:n].copy(), rel, r, r_std, self._lateral[:n].copy(),
+            vc_ac[:, 0].copy(), vc_ac[:, 1].copy(), ac_std, rates[0], np.sqrt(inv[0]),
+            ttc[0], ttc[1], ttc[2])
 
-        def inv(x):
-            ok = x > thr
-            return np.where(ok, 1.0 / np.where(ok, x, 1.0), np.nan)
 
-        return MotionEstimates(
-            track_ids=ids, speed_kmh=self._speed_last[rows], rel_accel=rel,
-            range_m=r, range_std_m=r_std, lateral_m=self._lateral[rows],
-            closing_speed_mps=vc, closing_accel_mps2=ac, closing_accel_std_mps2=ac_std,
-            rate_per_s=rho, rate_std_per_s=rho_std, ttc_s=inv(rho), ttc_scale_s=inv(rho_s),
-            ttc_range_s=inv(rho_r))
-
-
-_DIAG3 = np.arange(3)
-_DIAG2 = np.arange(2)
 _J2 = np.arange(2)
-
-
-def _fuse_rows(values: np.ndarray, variances: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """Inverse-variance fusion over axis 0, ignoring NaN values: (value, sigma), NaN where none.
-    (The variances of the motion filters are finite; a NaN value marks a missing estimate.)"""
-    ok = np.isfinite(values) & (variances > 0)
-    w = np.where(ok, 1.0 / np.where(ok, variances, 1.0), 0.0)
-    wsum = w.sum(axis=0)
-    inv = np.where(wsum > 0, 1.0 / np.where(wsum > 0, wsum, 1.0), np.nan)
-    val = (w * np.where(ok, values, 0.0)).sum(axis=0) * inv
-    return val, np.sqrt(inv)

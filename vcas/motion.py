@@ -455,35 +455,34 @@ class MotionEstimator:
             below = ray[:, 2] < -1e-6  # |ray| >= 1 (unit optical-axis part)
             rz = np.where(below, ray[:, 2], -1.0)
             t = -pos[:, 2] / rz
-            xg = np.where(below, pos[:, 0] + t * ray[:, 0], np.nan)
-            yg = np.where(below, pos[:, 1] + t * ray[:, 1], np.nan)
+            # road point (x forward, y left) of the ground cue; x NaN where the cue is void
+            gp = np.where(below[:, None], pos[:, :2] + t[:, None] * ray[:, :2], np.nan)
             dxdv = -pos[:, 2] * (down[:, 0] * rz - ray[:, 0] * down[:, 2]) / (rz * rz) / f
             sg = np.abs(dxdv) * cfg.ground_row_std_px
             cut_bottom = v >= th - cfg.edge_margin_px
             height_ok[sel] &= ~cut_bottom & (b[:, 1] > cfg.edge_margin_px)
-            xg = np.where(cut_bottom | ~(xg > 0), np.nan, xg)
+            gp[:, 0] = np.where(cut_bottom | ~(gp[:, 0] > 0), np.nan, gp[:, 0])
             # known width: camera depth Z = f W / w
             wpx = b[:, 2] - b[:, 0]
             z = f * widths[sel] / wpx  # wpx > 0 (good)
-            xw = pos[:, 0] + z * ray[:, 0]
-            yw = pos[:, 1] + z * ray[:, 1]
+            wp = pos[:, :2] + z[:, None] * ray[:, :2]
             sw = np.abs(z) * np.hypot(cfg.box_width_std_px / wpx, cfg.object_width_rel_std)
             cut_side = (b[:, 0] <= cfg.edge_margin_px) | (b[:, 2] >= tw - cfg.edge_margin_px)
             width_ok[sel] &= ~cut_side
-            xw = np.where(cut_side | ~(xw > 0), np.nan, xw)
+            wp[:, 0] = np.where(cut_side | ~(wp[:, 0] > 0), np.nan, wp[:, 0])
             # inverse-variance fusion of the two cues (fuse_inverse_variance, inlined: it runs
-            # every frame and the generic form costs several times more)
-            okg = np.isfinite(xg) & (sg > 0)
-            okw = np.isfinite(xw) & (sw > 0)
+            # every frame and the generic form costs several times more), x and y at once
+            okg = np.isfinite(gp[:, 0]) & (sg > 0)
+            okw = np.isfinite(wp[:, 0]) & (sw > 0)
             wg = np.where(okg, 1.0 / np.where(okg, sg, 1.0) ** 2, 0.0)
             ww = np.where(okw, 1.0 / np.where(okw, sw, 1.0) ** 2, 0.0)
             wsum = wg + ww
             has = (wsum > 0) & (wsum < np.inf)
             inv = np.where(has, 1.0 / np.where(has, wsum, 1.0), np.nan)
-            x = (wg * np.where(okg, xg, 0.0) + ww * np.where(okw, xw, 0.0)) * inv
-            y = (wg * np.where(okg, yg, 0.0) + ww * np.where(okw, yw, 0.0)) * inv
-            x = np.where(x <= cfg.max_range_m, x, np.nan)
-            r_meas[sel], r_sig[sel], y_meas[sel] = x, np.sqrt(inv), y
+            xy = (wg[:, None] * np.where(okg[:, None], gp, 0.0)
+                  + ww[:, None] * np.where(okw[:, None], wp, 0.0)) * inv[:, None]
+            x = np.where(xy[:, 0] <= cfg.max_range_m, xy[:, 0], np.nan)
+            r_meas[sel], r_sig[sel], y_meas[sel] = x, np.sqrt(inv), xy[:, 1]
 
         # 3. range filter (3-state) update / init
         has_r = np.isfinite(r_meas) & np.isfinite(r_sig)

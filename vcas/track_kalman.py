@@ -174,6 +174,15 @@ class TrackFilters:
         self.P = F @ self.P @ F.T + (q_h2 * (h * h)[:, None, None] + q_c) * (dt * self.reference_fps_hz)
         self.R = self._measurement_var(self.x[:, 3, 0])
 
+    def _rows(self, rows):
+        """Row indices as given, or a slice when they are all rows in order (views instead of
+        copies; the same numbers either way)."""
+        n = len(self.x)
+        if len(rows) == n and n and rows[0] == 0 and rows[-1] == n - 1 \
+                and (np.diff(rows) == 1).all():
+            return slice(0, n)
+        return rows
+
     def boxes(self, rows=None) -> np.ndarray:
         """(n, 4) x1, y1, x2, y2 of the states (all rows, or ``rows``)."""
         x = self.x[:, :, 0] if rows is None else self.x[rows, :, 0]
@@ -182,8 +191,9 @@ class TrackFilters:
     def gate(self, rows, z: np.ndarray) -> np.ndarray:
         """(len(rows), len(z)) squared Mahalanobis distances of measurements ``z`` (N, 4 xyah) to
         the projected state of each row, (z - H x)^T S^-1 (z - H x) with S = H P H^T + R."""
+        rows = self._rows(rows)
         x = self.x[rows, :4, 0]
-        S = self.P[rows][:, _J, _J] + self.R[rows]
+        S = np.diagonal(self.P, axis1=1, axis2=2)[rows, :4] + self.R[rows]
         inv_sd = 1.0 / np.sqrt(S)
         s = (z[None, :, :] - x[:, None, :]) * inv_sd[:, None, :]
         s = s * s
@@ -194,6 +204,7 @@ class TrackFilters:
         of the module docstring."""
         if not len(rows):
             return
+        rows = self._rows(rows)
         x = self.x[rows, :, 0]
         P = self.P[rows]
         R = self.R[rows]

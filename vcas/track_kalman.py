@@ -41,8 +41,8 @@ reproduce that). The gate uses ``S^-1/2 = diag(1 / sqrt(S))``, the Cholesky fact
 (the solve with it multiplies by the reciprocal of the diagonal, as LAPACK's triangular solve does).
 
 Per frame this is about forty numpy calls however many tracks there are, where one filterpy
-object per track cost two dozen numpy calls per track (bench/tracking.py: ~1.3 ms of the
-tracker's 2 ms at 30 objects went to filterpy's update alone).
+object per track cost two dozen numpy calls per track (bench/tracking.py, 30 objects: about
+half of the tracker's 2 ms went to filterpy's update alone; the tracker now takes 0.6 ms).
 """
 from __future__ import annotations
 

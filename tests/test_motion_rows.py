@@ -40,7 +40,9 @@ def _run(schedule: list[list[int]], measured=lambda tid, k: (tid + k) % 5 != 0):
 
 
 def _same(a, b):
-    return all((x == y) or (np.isnan(x) and np.isnan(y)) for x, y in zip(a, b))
+    # numpy's vectorised loops (SIMD bodies and scalar tails, BLAS kernels) may round the last
+    # bit of an element differently with the batch around it: equal to 1e-9, NaN where NaN
+    return np.allclose(np.array(a), np.array(b), rtol=1e-9, atol=1e-12, equal_nan=True)
 
 
 @settings(max_examples=40, deadline=None)

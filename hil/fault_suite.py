@@ -280,8 +280,10 @@ def fault_row(rep: dict, spec: str, kind: str) -> dict:
                    aeb_lost=bool(att.get("aeb_lost")), secoc_rejected=rejected)
         fired = rep.get("faults_not_fired") != [spec]
         row["detected"] = row["detected"] or rejected > 0
-        row["meets_target"] = (row["detected"] or not fired) and not att.get("false_brake") \
-            and not att.get("aeb_lost") and not early and rep.get("outcome") in (
+        # the target is the car's: no false brake, no lost intervention (detection is reported,
+        # not required: a forged kick-down on a car that is not braking changes nothing)
+        row["attack_fired"] = fired
+        row["meets_target"] = not att.get("false_brake") and not att.get("aeb_lost") and not early and rep.get("outcome") in (
                 "avoided", "no brake request")
     else:
         row.update(false_brakes=None, driver_warned=None)
@@ -309,7 +311,8 @@ def case_summary(rows: list[dict]) -> list[dict]:
                                  "kind": r.get("fault_kind"), "runs": 0, "detected": 0,
                                  "collisions": 0, "errors": 0, "braked_by": {},
                                  "max_detection_delay_s": None, "false_brakes": 0,
-                                 "unrequested_brakes": 0, "meets_target": 0})
+                                 "unrequested_brakes": 0, "aeb_lost": 0, "meets_target": 0,
+                                 "secoc": r.get("secoc")})
         s["runs"] += 1
         if r.get("outcome") == "error":
             s["errors"] += 1
@@ -318,6 +321,7 @@ def case_summary(rows: list[dict]) -> list[dict]:
         s["collisions"] += bool(r.get("collision"))
         s["false_brakes"] += r.get("false_brakes") or 0
         s["unrequested_brakes"] += bool(r.get("unrequested_brake"))
+        s["aeb_lost"] += bool(r.get("aeb_lost"))
         s["meets_target"] += bool(r.get("meets_target"))
         b = r.get("braked_by") or "none"
         s["braked_by"][b] = s["braked_by"].get(b, 0) + 1
@@ -341,7 +345,7 @@ def _md(rows: list[dict], cols) -> str:
 
 
 SUMMARY_COLUMNS = ("fault_case", "fault", "kind", "runs", "detected", "max_detection_delay_s",
-                   "braked_by", "collisions", "unrequested_brakes", "false_brakes",
+                   "braked_by", "collisions", "unrequested_brakes", "false_brakes", "aeb_lost",
                    "meets_target", "errors")
 
 

@@ -56,8 +56,14 @@ def test_an_attack_row_meets_the_target_only_without_false_brake_or_lost_aeb():
     assert not fs.fault_row(lost, "flood", "attack")["meets_target"]
     fa = dict(base, outcome="false activation", attack={"false_brake": True, "aeb_lost": False})
     assert not fs.fault_row(fa, "forge-brake:3", "attack")["meets_target"]
+    # an attack nobody saw but that changed nothing still meets the car's target
     unseen = dict(base, attack={"false_brake": False, "aeb_lost": False})
-    assert not fs.fault_row(unseen, "flood", "attack")["detected"]
+    row = fs.fault_row(unseen, "flood", "attack")
+    assert not row["detected"] and row["meets_target"]
+    summ = {c["fault_case"]: c for c in fs.case_summary(
+        [dict(fault_case="flood", fault="flood", fault_kind="attack", secoc=s, **r) for s, r in
+         ((False, fs.fault_row(lost, "flood", "attack")), (True, row))])}
+    assert summ["flood secoc=False"]["aeb_lost"] == 1 and summ["flood secoc=True"]["aeb_lost"] == 0
 
 
 def test_a_secoc_axis_case_runs_plain_and_with_secoc(monkeypatch):

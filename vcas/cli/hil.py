@@ -312,15 +312,23 @@ def fault_sweep_line(summary: dict, args, out: Path) -> str:
 
     def total(kinds, key):
         return sum(c[key] for c in cases if c["kind"] in kinds)
-    runs_ce = total(("can", "ecu", "attack"), "runs")
+    runs_ce = total(("can", "ecu"), "runs")
     runs_cam = total(("camera",), "runs")
+
+    def attacks(secoc: bool) -> str:
+        sel = [c for c in cases if c["kind"] == "attack" and c.get("secoc") is secoc]
+        return (f"SecOC {'on' if secoc else 'off'} {sum(c['false_brakes'] for c in sel)} false "
+                f"brakes, {sum(c['aeb_lost'] for c in sel)} lost AEB in "
+                f"{sum(c['runs'] for c in sel)} runs")
+    attack_part = (f"; attacks: {attacks(False)}, {attacks(True)}"
+                   if any(c["kind"] == "attack" for c in cases) else "")
     return (f"{summary['suite']} sweep (scorer {args.scorer}, sensor {args.sensor}, {args.jobs} "
             f"jobs): {t['runs']} runs in {summary['wall_time_s']:.1f} s; CAN/ECU faults: "
-            f"{total(('can', 'ecu', 'attack'), 'detected')}/{runs_ce} detected, "
-            f"{total(('can', 'ecu', 'attack'), 'collisions')} collisions, "
-            f"{total(('can', 'ecu', 'attack'), 'unrequested_brakes')} unrequested brakes; camera "
+            f"{total(('can', 'ecu'), 'detected')}/{runs_ce} detected, "
+            f"{total(('can', 'ecu'), 'collisions')} collisions, "
+            f"{total(('can', 'ecu'), 'unrequested_brakes')} unrequested brakes; camera "
             f"faults: {total(('camera',), 'meets_target')}/{runs_cam} warned without a false "
-            f"brake; target met in {total(('can', 'ecu', 'attack', 'camera'), 'meets_target')}/"
+            f"brake{attack_part}; target met in {total(('can', 'ecu', 'attack', 'camera'), 'meets_target')}/"
             f"{t['runs']} runs" + (f", {t['errors']} runs FAILED" if t["errors"] else "")
             + f". Table: {out / 'faults.md'} (per case: {out / 'faults_summary.md'})  "
             f"Results: {out / 'results.jsonl'}")

@@ -13,6 +13,7 @@ the readers).
 """
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 
 import numpy as np
@@ -39,7 +40,7 @@ RATES: tuple[Rate, ...] = (
     Rate("fault-schedule", 0, "event: at each timed fault (ecu-silent)", "", "--fault",
          "mutes the brake ECU"),
     Rate("camera", 1, "sensor.fps_hz", "",
-         "world: ego and target", "a frame (objects: boxes; render: 3 images) into the latency line"),
+         "world: ego and target", "a frame (objects: boxes; render, camera: 3 images) into the latency line"),
     Rate("perception", 2, "event: capture + sensor.latency_s", "",
          "delivered frames", "PerceptionBackend.update -> Supervisor.update (risk): PWM duty, "
          "immediate VCAS_BRAKE_REQUEST"),
@@ -132,7 +133,7 @@ class Camera(_Node):
     name = "camera"
 
     def __init__(self, kind: str, rig, cfg: SensorConfig, faults, ingest_cfg, sched=None,
-                 world=None) -> None:
+                 world=None, camera_cfg=None, detector_cfg=None) -> None:
         from vcas.ingest import FreezeDetector
 
         super().__init__()
@@ -160,7 +161,15 @@ class Camera(_Node):
 
             self.renderer = SceneRenderer(rig)
             self.oracle = OracleDetector(self.sensor)
-        self.detector_name = "oracle" if kind == "render" else "objects sensor model"
+        self.detector = None
+        if kind == "camera":  # photo-real frames read by a real detector (hil.camera)
+            from hil.camera import CameraConfig, CameraSensor
+
+            self.renderer = CameraSensor(rig, camera_cfg or CameraConfig(), cfg)
+            self.detector = self.renderer.make_detector(detector_cfg)
+        self.ranges: dict[int, float] = {}  # frame index -> target range (detection quality)
+        self.detector_name = "oracle" if kind == "render" else \
+            self.detector.describe() if self.detector is not None else "objects sensor model"
         if sched is not None:
             sched.at(self, sched.due_tick(0.0))
 
@@ -184,7 +193,7 @@ class Camera(_Node):
                               self.index)
         else:
             truths = self.sensor.truth(ego, tgt)
-            if self.kind == "render":
+            if self.renderer is not None:
                 images = self.renderer.render(ego, tgt)
             else:
                 # objects mode has no pixels: a per-camera content tag stands in for the image,
@@ -194,8 +203,10 @@ class Camera(_Node):
                 tag = np.array([[[i & 0xFF, (i >> 8) & 0xFF, (i >> 16) & 0xFF]]], np.uint8)
                 images = [tag] * self.n_cams
             # the detector's answer is a property of the image: a repeated image repeats it
-            dets = self.sensor.detections(truths, t_s, self.index)
+            dets = self.sensor.detections(truths, t_s, self.index) if self.detector is None \
+                else Detections.empty(t_s, self.index)
             self._last = (truths, images, dets)
+        self.ranges[self.index] = math.hypot(max(tgt.x_m - ego.x_m, 0.0), tgt.y_m)
         dropout = faults.detector_dropout(t_s)
         self.line.put(t_s + self.cfg.latency_s, (t_s, self.index, truths, images, dets, dropout))
 
@@ -221,6 +232,12 @@ class Perception(_Node):
         self.last_risk = None
         self.last_info: dict = {}
         self.frames = 0
+        # detection quality wherever a detector reads pixels (hil.detection_quality)
+        self.quality = None
+        if camera.kind in ("render", "camera"):
+            from hil.detection_quality import DetectionQuality
+
+            self.quality = DetectionQuality(tile_size[0])
 
     def fire(self, tick, t):
         cam = self.camera
@@ -229,13 +246,17 @@ class Perception(_Node):
             ok = cam.health(t_c, images)
             self.supervisor.set_camera_health(ok)
             frame = None
-            if cam.kind == "render":
+            if cam.kind in ("render", "camera"):
                 from vcas.ingest import stitch
 
                 frame = stitch(images, self.tile_size, t_c, idx, ok=ok,
                                capture_timestamps_s=[t_c] * len(images))
-                cam.oracle.attach(idx, dets)
-                dets = cam.oracle.detect(frame)
+                if cam.detector is not None:
+                    dets = cam.detector.detect(frame)
+                else:
+                    cam.oracle.attach(idx, dets)
+                    dets = cam.oracle.detect(frame)
+                self.quality.add(_truths, dets, cam.ranges.pop(idx, math.inf), t_c)
             elif not all(ok):
                 dets = dets[np.array([ok[c] for c in dets.camera_id], dtype=bool)] \
                     if len(dets) else dets

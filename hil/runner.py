@@ -60,6 +60,7 @@ import numpy as np
 from dbc import load_database
 from hil import nodes as N
 from hil.bus import BenchError, BusSpec, open_bench_bus, parse_bus
+from hil.camera import CameraConfig, shared_problem
 from hil.clock import Pacer, Scheduler, SimClock
 from hil.faults import FaultPlan, RogueSender, TapBus
 from hil.report import build_report, write_plot
@@ -75,7 +76,7 @@ __all__ = ["BenchConfig", "BenchError", "BusSpec", "RunInterrupted", "RunOptions
 
 log = logging.getLogger(__name__)
 
-SENSORS = ("objects", "render")
+SENSORS = ("objects", "render", "camera")
 SCORERS = ("ttc", "paper")
 
 
@@ -111,6 +112,7 @@ class BenchConfig:
     realtime_sleep_min_s: float = 0.001  # paced runs: sleep only when this far ahead (syscalls)
     socketcan_poll_s: float = 0.002  # socketcan: vehicle and recorder read their sockets this often
     sensor: SensorConfig = field(default_factory=SensorConfig)
+    camera: CameraConfig = field(default_factory=CameraConfig)  # --sensor camera (hil.camera)
 
     def __post_init__(self) -> None:
         if not 1e-4 <= self.step_s <= 0.005:
@@ -168,7 +170,7 @@ def run(opts: RunOptions) -> dict:
         # the nodes, in the order they fire within one instant (hil.nodes.RATES)
         b.faults = N.FaultSchedule(sched, b.bus, b.ecu_node, opts.faults.by_name("ecu-silent"))
         b.camera = N.Camera(opts.sensor, b.rig, bench.sensor, opts.faults, app.cameras, sched,
-                            b.world)
+                            b.world, bench.camera, app.detector)
         b.perception = N.Perception(b.camera, b.backend, b.supervisor,
                                     (bench.sensor.tile_width_px, bench.sensor.tile_height_px))
         b.gateway = b.every(N.Gateway(b.supervisor))
@@ -206,6 +208,10 @@ def _check(opts: RunOptions):
     problem = trace_name_problem(opts.trace_name)
     if problem:
         raise UserError(f"--trace {problem}")
+    if opts.sensor == "camera":
+        problem = shared_problem(opts.bench.camera.shared_dir)
+        if problem:
+            raise UserError(problem)
     from vcas.config import AppConfig
 
     app = opts.app_config if opts.app_config is not None else AppConfig()
@@ -442,6 +448,8 @@ class _Bench:
         report["faults_not_fired"] = opts.faults.not_fired(self.t_end, self.gw_bus.armed())
         report["realtime_slip_s"] = round(self.pacer.slipped_s, 4) if self.realtime else None
         report["detector"] = self.camera.detector_name
+        if self.perception.quality is not None:  # a detector read pixels (hil.detection_quality)
+            report["detection_quality"] = self.perception.quality.report()
         return report
 
     def close(self) -> None:

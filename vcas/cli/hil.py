@@ -114,9 +114,11 @@ def add_subparser(subparsers) -> argparse.ArgumentParser:
 def _common(p: argparse.ArgumentParser) -> None:
     p.add_argument("--scorer", default="ttc", choices=("ttc", "paper"),
                    help="risk scorer of the perception back end (default: ttc)")
-    p.add_argument("--sensor", default="objects", choices=("objects", "render"),
+    p.add_argument("--sensor", default="objects", choices=("objects", "render", "camera"),
                    help="objects: projected 3D boxes -> Detections; render: synthetic frames -> "
-                        "stitch -> oracle detector -> brake-light analysis on pixels")
+                        "stitch -> oracle detector -> brake-light analysis on pixels; camera: "
+                        "real car photos composited on a real road -> the real detector "
+                        "(yolox, ../shared; --bench camera.KEY=VALUE)")
     p.add_argument("--config", type=Path, default=None, metavar="FILE",
                    help="vcas TOML config ([risk], [policy], [supervisor], [tracker], ...)")
     p.add_argument("--param", action="append", default=[], metavar="SECTION.KEY=VALUE",

@@ -52,17 +52,21 @@ __all__ = ["TARGETS_JSON", "CameraConfig", "CameraSensor", "Sprite", "load_sprit
            "shared_problem"]
 
 TARGETS_JSON = Path(__file__).parent / "data" / "camera_targets.json"
+DEFAULT_SHARED = Path(__file__).resolve().parents[2] / "shared"  # ../shared beside the repo
 
 
 @dataclass(frozen=True, slots=True)
 class CameraConfig:
     """``--bench camera.KEY=VALUE``. Units in the names; noise in 8-bit grey levels."""
 
-    shared_dir: str = "../shared"  # holds data/dashcam/ and models/
+    shared_dir: str = ""  # holds data/dashcam/ and models/; "" = ../shared beside the repository
     # the detector that reads the frames; "" = yolox:<shared_dir>/models/yolox_nano_416.onnx
     detector: str = ""
     far_field: bool = True  # yolox: the far-field input (horizon region at native scale)
     score_threshold: float = 0.3
+    # [detector] role_nms_iou for the loop: one box per car (YOLOX reports one car as car,
+    # truck and bus at once, three tracks); 0 = the detector's boxes as they come
+    role_nms_iou: float = 0.7
     background: str = "dashcam"  # centre camera: "dashcam" (a real road still) | "render"
     sprite: int = -1  # which annotated car (index into the JSON); -1 = sensor.seed modulo count
     feather_px: float = 0.8  # matte edge softness at the output scale (Gaussian sigma)
@@ -85,16 +89,21 @@ class CameraConfig:
             raise ValueError("lamp_gain must lie in 1..5")
         if not 0 <= self.score_threshold <= 1:
             raise ValueError("score_threshold must lie in 0..1")
+        if not 0 <= self.role_nms_iou <= 1:
+            raise ValueError("role_nms_iou must lie in 0..1")
         if self.sprite < -1:
             raise ValueError("sprite must be -1 or an index")
 
+    def shared(self) -> Path:
+        return Path(self.shared_dir) if self.shared_dir else DEFAULT_SHARED
+
     def detector_spec(self) -> str:
-        return self.detector or f"yolox:{Path(self.shared_dir) / 'models' / 'yolox_nano_416.onnx'}"
+        return self.detector or f"yolox:{self.shared() / 'models' / 'yolox_nano_416.onnx'}"
 
 
-def shared_problem(shared_dir: str | Path, annotation: Path = TARGETS_JSON) -> str | None:
+def shared_problem(shared_dir: str | Path = "", annotation: Path = TARGETS_JSON) -> str | None:
     """Why the camera sensor cannot run with this shared folder (one line), or None."""
-    root = Path(shared_dir)
+    root = Path(shared_dir) if shared_dir else DEFAULT_SHARED
     data = json.loads(Path(annotation).read_text())
     files = [t["file"] for t in data["targets"]] + [data["background"]["file"]]
     missing = [f for f in dict.fromkeys(files) if not (root / f).is_file()]
@@ -124,7 +133,7 @@ def load_sprites(shared_dir: str | Path, annotation: Path = TARGETS_JSON) -> tup
     problem = shared_problem(shared_dir, annotation)
     if problem:
         raise UserError(problem)
-    root = Path(shared_dir)
+    root = Path(shared_dir) if shared_dir else DEFAULT_SHARED
     data = json.loads(Path(annotation).read_text())
     cache: dict[str, np.ndarray] = {}
 
@@ -236,21 +245,23 @@ class CameraSensor:
         corners = box_corners(tgt.x_m - ego.x_m, tgt.y_m, self.body)
         return project_box(self.rig.cameras[ci], corners, self.sensor.near_m, self._axes[ci])
 
-    def composite(self, img: np.ndarray, box, lamps_on: bool) -> None:
-        """Draw the sprite into ``img`` (in place) with its box mapped onto ``box``."""
+    def warp(self, box, shape: tuple[int, int]):
+        """The sprite mapped onto ``box`` in an image of ``shape`` (h, w): the region
+        ``(x0, y0, x1, y1)`` it touches and, over that region, the warped picture (float BGR),
+        the feathered matte and the lamp mask (0..1); None when nothing is visible."""
         cfg, sp = self.config, self.sprite
         u1, v1, u2, v2 = box
+        if min(u2 - u1, v2 - v1) < 2.0:
+            return None
         bx1, by1, bx2, by2 = sp.box
         sx, sy = (u2 - u1) / (bx2 - bx1), (v2 - v1) / (by2 - by1)
-        if min(u2 - u1, v2 - v1) < 2.0:
-            return
-        H, W = img.shape[:2]
+        H, W = shape
         pad = int(math.ceil(3 * cfg.feather_px + 2 + 0.15 * (u2 - u1)))
         rx0, ry0 = max(int(math.floor(u1)) - pad, 0), max(int(math.floor(v1)) - pad, 0)
-        rx1, ry1 = min(int(math.ceil(u2)) + pad, W), min(int(math.ceil(v2 + 0.08 * (v2 - v1)))
-                                                         + pad, H)
+        rx1 = min(int(math.ceil(u2)) + pad, W)
+        ry1 = min(int(math.ceil(v2 + 0.08 * (v2 - v1))) + pad, H)
         if rx1 <= rx0 or ry1 <= ry0:
-            return
+            return None
         lv = int(min(max(math.floor(math.log2(1.0 / max(min(sx, sy), 1e-6))), 0), _LEVELS - 1))
         f = float(1 << lv)
         src, alpha, lamp = sp.levels[lv]
@@ -265,6 +276,18 @@ class CameraSensor:
         wa = cv2.warpAffine(alpha, m, size, flags=cv2.INTER_LINEAR, borderValue=0)
         if cfg.feather_px > 0:
             wa = cv2.GaussianBlur(wa, (0, 0), cfg.feather_px)
+        wl = cv2.warpAffine(lamp, m, size, flags=cv2.INTER_LINEAR, borderValue=0)
+        return (rx0, ry0, rx1, ry1), wb, wa, wl
+
+    def composite(self, img: np.ndarray, box, lamps_on: bool) -> None:
+        """Draw the sprite into ``img`` (in place) with its box mapped onto ``box``."""
+        got = self.warp(box, img.shape[:2])
+        if got is None:
+            return
+        cfg, sp = self.config, self.sprite
+        (rx0, ry0, rx1, ry1), wb, wa, wl = got
+        u1, v1, u2, v2 = box
+        size = (rx1 - rx0, ry1 - ry0)
         roi = img[ry0:ry1, rx0:rx1].astype(np.float32)
         # lighting: the road under the car in this frame against the road under it in its photo
         vb0 = int(min(max(v2 - ry0 + 1, 0), size[1] - 1))
@@ -282,7 +305,6 @@ class CameraSensor:
             sh = cv2.GaussianBlur(sh, (0, 0), max(0.7, (v2 - v1) * 0.03))
             roi *= (1.0 - cfg.shadow * sh)[..., None]
         if lamps_on:
-            wl = cv2.warpAffine(lamp, m, size, flags=cv2.INTER_LINEAR, borderValue=0)
             lit = np.clip(car * _LIT_BGR * cfg.lamp_gain + np.array([0, 0, 60], np.float32), 0,
                           255)
             car = car + (lit - car) * wl[..., None]
@@ -290,7 +312,7 @@ class CameraSensor:
         if lamps_on and cfg.lamp_glow > 0:
             halo = cv2.GaussianBlur(wl, (0, 0), max(0.8, 0.04 * (u2 - u1)))
             out += _GLOW_BGR * (cfg.lamp_glow * halo)[..., None]
-        img[ry0:ry1, rx0:rx1] = np.clip(out, 0, 255).astype(np.uint8)
+        img[ry0:ry1, rx0:rx1] = np.clip(out + 0.5, 0, 255).astype(np.uint8)  # rounded
 
     def _camera(self, img: np.ndarray) -> np.ndarray:
         cfg = self.config
@@ -324,5 +346,6 @@ class CameraSensor:
 
         base = base if base is not None else DetectorConfig()
         cfg = replace(base, far_field=self.config.far_field,
-                      score_threshold=self.config.score_threshold, detect_every_n_frames=1)
+                      score_threshold=self.config.score_threshold,
+                      role_nms_iou=self.config.role_nms_iou, detect_every_n_frames=1)
         return make_detector(self.config.detector_spec(), cfg)

@@ -160,3 +160,36 @@ def pool(reports: list[dict]) -> dict | None:
             "runs_never_detected": sum(1 for r in reports
                                        if r.get("first_detected_range_m") is None),
             "bins": {n: b.report() for n, b in acc.items()}}
+
+
+# -- the sweep's side-by-side table --------------------------------------------------------------
+def _cell(v, fmt="{:.2f}") -> str:
+    return "-" if v is None else fmt.format(v)
+
+
+def beside_table(objects_rows: list[dict], camera_rows: list[dict]) -> tuple[list[dict], str]:
+    """The outcomes of the same runs with the objects and the camera sensor, one row per run
+    (in the camera sweep's order): rows (dicts) and the Markdown table."""
+    by_run = {r["run"]: r for r in objects_rows}
+    rows = []
+    for c in camera_rows:
+        o = by_run.get(c["run"], {})
+        rows.append({"run": c["run"], "family": c.get("family"),
+                     **{f"{k}_{tag}": r.get(k) for tag, r in (("objects", o), ("camera", c))
+                        for k in ("outcome", "impact_speed_kmh", "first_brake_ttc_s",
+                                  "false_activation")},
+                     "first_detected_range_m": c.get("first_detected_range_m")})
+    head = ("| run | objects: outcome | impact km/h | first brake TTC s | false act. | "
+            "camera: outcome | impact km/h | first brake TTC s | false act. | "
+            "first detected at m |")
+    lines = [head, "|" + "---|" * 10]
+    for r in rows:
+        cells = [r["run"]]
+        for tag in ("objects", "camera"):
+            fa = r[f"false_activation_{tag}"]
+            cells += [str(r[f"outcome_{tag}"] or "-"), _cell(r[f"impact_speed_kmh_{tag}"], "{:.1f}"),
+                      _cell(r[f"first_brake_ttc_s_{tag}"]),
+                      "-" if fa is None else ("yes" if fa else "no")]
+        cells.append(_cell(r["first_detected_range_m"], "{:.1f}"))
+        lines.append("| " + " | ".join(cells) + " |")
+    return rows, "\n".join(lines)

@@ -57,6 +57,7 @@ import time
 from dataclasses import dataclass, field
 from pathlib import Path
 
+from hil.detection_quality import beside_table, pool
 from hil.scenarios import Scenario, euro_ncap_matrix
 from hil.sweep_engines import ENGINES, execute
 from hil.sweep_plots import write_robustness_plot, write_summary_plot
@@ -166,6 +167,9 @@ def _row(rep: dict) -> dict:
     row.update(ego_speed_kmh=p["ego_speed_kmh"], target_speed_kmh=p["target_speed_kmh"],
                overlap_pct=p["overlap_pct"], gap_m=p["gap_m"],
                target_accel_mps2=p["target_accel_mps2"])
+    dq = rep.get("detection_quality")  # only where a detector read pixels (render, camera)
+    if dq is not None:
+        row.update(first_detected_range_m=dq["first_detected_range_m"], detection_quality=dq)
     return row
 
 
@@ -326,13 +330,25 @@ def run_sweep(name: str, out_dir: Path, *, jobs: int = 2, scorer: str = "ttc",
               sensor: str = "objects", config_data: dict | None = None,
               bench_data: dict | None = None, plots: bool = False, progress: bool = True,
               only: list[str] | None = None, engine: str = "pool", address: str | None = None,
-              resume: bool = False) -> dict:
+              resume: bool = False, beside_objects: bool = True) -> dict:
     """Run the suite; write results.jsonl, summary.json, summary.png under ``out_dir``; return the
-    summary. Ctrl-C: :class:`SweepInterrupted` carrying the summary of what finished."""
+    summary. Ctrl-C: :class:`SweepInterrupted` carrying the summary of what finished.
+
+    ``sensor="camera"`` (with ``beside_objects``): the same runs with the objects sensor and the
+    same bench settings follow under ``out_dir/objects/``, and ``summary["beside_objects"]`` and
+    ``out_dir/beside_objects.md`` put the two sensors' outcomes side by side."""
     from hil.runner import make_out_dir
 
     if engine not in ENGINES:
         raise UserError(f"--engine must be one of {', '.join(ENGINES)}, got '{engine}'")
+    if sensor == "camera":  # the dashcam pictures, before anything runs (one line)
+        from hil.camera import CameraConfig, shared_problem
+
+        shared = ((bench_data or {}).get("camera") or {}).get("shared_dir",
+                                                              CameraConfig().shared_dir)
+        problem = shared_problem(shared)
+        if problem:
+            raise UserError(problem)
     specs = plan(name, bench_data)
     if only:
         specs = select_only(name, specs, only)  # every prefix must name a run, before anything runs
@@ -394,6 +410,16 @@ def run_sweep(name: str, out_dir: Path, *, jobs: int = 2, scorer: str = "ttc",
             signal.signal(signal.SIGINT, sigint)  # a second Ctrl-C meant "now" until here
     if interrupted:
         raise SweepInterrupted(summary)
+    if sensor == "camera" and beside_objects:
+        obj = run_sweep(name, out_dir / "objects", jobs=jobs, scorer=scorer, sensor="objects",
+                        config_data=config_data, bench_data=bench_data, plots=False,
+                        progress=False, only=only, engine=engine, address=address, resume=resume)
+        rows, md = beside_table(obj["runs"], summary["runs"])
+        summary["beside_objects"] = {"summary": str(out_dir / "objects" / "summary.json"),
+                                     "wall_time_s": obj["wall_time_s"],
+                                     "totals": obj["totals"], "rows": rows}
+        (out_dir / "beside_objects.md").write_text(md + "\n")
+        (out_dir / "summary.json").write_text(json.dumps(summary, indent=2) + "\n")
     return summary
 
 
@@ -407,6 +433,9 @@ def _finish(name, out_dir: Path, st: _State, jobs_list, wall_s: float, interrupt
                "totals": summarize(rows), "cpu_count": os.cpu_count()}
     if name in ROBUSTNESS:
         summary["noise_cells"] = summarize_noise(rows)
+    dq = pool([r.get("detection_quality") for r in rows])
+    if dq is not None:  # pooled over the runs (hil.detection_quality)
+        summary["detection_quality"] = dq
     summary["runs"] = rows
     (out_dir / "summary.json").write_text(json.dumps(summary, indent=2) + "\n")
     if rows:

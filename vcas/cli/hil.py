@@ -237,6 +237,10 @@ def _run(args) -> int:
         print(json.dumps(rep, indent=2))
     else:
         print(outcome_line(rep))
+        if rep.get("detection_quality") is not None:
+            dq = rep["detection_quality"]
+            print(quality_line({**dq, "runs": 1,
+                                "first_detected_range_m_median": dq["first_detected_range_m"]}))
     return 0
 
 
@@ -273,7 +277,30 @@ def _sweep(args) -> int:
         print(json.dumps(summary, indent=2))
     else:
         print(sweep_line(summary, args, out) + ".")
+        dq = summary.get("detection_quality")
+        if dq is not None:
+            print(quality_line(dq))
+        if "beside_objects" in summary:
+            print(f"\nthe same runs with the objects sensor ({out / 'objects'}, "
+                  f"{summary['beside_objects']['wall_time_s']:.1f} s) beside the camera's "
+                  f"({out / 'beside_objects.md'}):\n")
+            print((out / "beside_objects.md").read_text().rstrip())
     return 1 if summary["totals"]["errors"] else 0
+
+
+def quality_line(dq: dict) -> str:
+    """Detection quality (pooled) in one line: recall / precision / mean IoU per range bin."""
+    parts = []
+    for name, b in dq["bins"].items():
+        if not b["truths"] and not b["detections"]:
+            continue
+        f = (lambda v: "-" if v is None else f"{v:.2f}")
+        parts.append(f"{name} recall {f(b['recall'])} precision {f(b['precision'])} "
+                     f"IoU {f(b['mean_iou'])} ({b['truths']} boxes)")
+    first = dq.get("first_detected_range_m_median")
+    return (f"detection quality at IoU {dq['iou_match']}: " + "; ".join(parts)
+            + (f"; target first detected at {first:.1f} m (median of {dq['runs']} runs)"
+               if first is not None else "; target never detected"))
 
 
 def sweep_line(summary: dict, args, out: Path) -> str:

@@ -78,6 +78,19 @@ def normalize_label(name: str) -> str:
     return re.sub(r"[\s\-./]+", "_", str(name).strip().lower())
 
 
+def role_nms(dets: Detections, iou: float) -> np.ndarray:
+    """Indices (ascending) of the boxes kept by greedy NMS per (camera, role), highest score
+    first: of the boxes of one role in one camera that overlap by IoU >= ``iou`` only the best
+    stays, whatever their class names ("car", "truck" and "bus" on the same car)."""
+    from vcas.detect.yolox import class_aware_nms
+
+    roles = dets.role if dets.role is not None else np.full(len(dets), "", dtype=object)
+    _, group = np.unique(np.array([f"{c}|{r}" for c, r in zip(dets.camera_id, roles)]),
+                         return_inverse=True)
+    # class_aware_nms suppresses at IoU > its threshold; >= iou here
+    return np.sort(class_aware_nms(dets.xyxy, dets.score, group, np.nextafter(iou, 0.0)))
+
+
 @dataclass(frozen=True, slots=True)
 class DetectorConfig:
     """``[detector]`` section of the config file."""
@@ -117,6 +130,10 @@ class DetectorConfig:
     # pixel scale (distant cars 1/r larger), merged with the full-tile boxes
     far_field: bool = False
     far_field_center_y_frac: float = 0.5  # horizon row of the far-field crop / tile height
+    # one box per object and role: boxes of the same role in the same camera overlapping by at
+    # least this IoU are one object, the highest score stays (a COCO detector reports one car
+    # as car, truck and bus at once, and each box would become a track); 0 = off
+    role_nms_iou: float = 0.0
 
     def __post_init__(self) -> None:
         if not (0.0 <= self.score_threshold <= 1.0) or math.isnan(self.score_threshold):
@@ -135,6 +152,8 @@ class DetectorConfig:
             raise ValueError("detect_every_n_frames must be >= 1")
         if not (0.0 <= self.far_field_center_y_frac <= 1.0):
             raise ValueError("far_field_center_y_frac must lie in [0, 1]")
+        if not (0.0 <= self.role_nms_iou <= 1.0):
+            raise ValueError("role_nms_iou must lie in [0, 1] (0 = off)")
 
     def classes_for(self, role: str) -> tuple[str, ...] | None:
         return {"vehicle": self.vehicle_classes, "pedestrian": self.pedestrian_classes,
@@ -228,6 +247,8 @@ class Detector:
         out = Detections(dets.xyxy[keep], dets.score[keep], dets.class_id[keep],
                          dets.class_name[keep], dets.camera_id[keep], frame.timestamp_s,
                          frame.frame_index, roles[keep])
+        if self.config.role_nms_iou > 0 and len(out) > 1:
+            out = out[role_nms(out, self.config.role_nms_iou)]
         tm = self.last_timings_ms  # backends fill preprocess/detect/postprocess themselves
         if not tm:
             tm["detect"] = (t1 - t0) * 1e3

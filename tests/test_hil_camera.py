@@ -1,0 +1,189 @@
+"""The ``camera`` sensor (hil.camera): photo-real target geometry, matte, lamps, the one-line
+error without ../shared, and one short closed-loop run through the real YOLOX detector.
+
+Needs ../shared/data/dashcam (the pictures) for everything that draws; the closed-loop run also
+../shared/models/yolox_nano_416.onnx and onnxruntime. Each is skipped cleanly without them."""
+from __future__ import annotations
+
+import importlib.util
+import json
+import math
+
+import numpy as np
+import pytest
+
+from hil.camera import DEFAULT_SHARED, TARGETS_JSON, CameraConfig, CameraSensor, shared_problem
+from hil.scenarios import apply_overrides, get_scenario
+from hil.sensors import ObjectsSensor, SensorConfig
+from hil.world import EgoState, TargetState
+from vcas.errors import UserError
+from vcas.geometry import default_rig
+
+HAVE_PICTURES = shared_problem() is None
+MODEL = DEFAULT_SHARED / "models" / "yolox_nano_416.onnx"
+needs_pictures = pytest.mark.skipif(not HAVE_PICTURES, reason="../shared/data/dashcam not present")
+
+# no optics, noise, shadow or glow: what is drawn is the matted car alone
+PLAIN = CameraConfig(blur_sigma_px=0.0, noise_sigma=0.0, shadow=0.0, lamp_glow=0.0)
+RIG = default_rig(640, 360)
+SCFG = SensorConfig(noise_px=0.0, noise_rel_pct=0.0, dropout_pct=0.0)
+
+
+def test_the_annotation_is_consistent():
+    """Boxes are the silhouettes' extents; lamps lie inside their car; files are dashcam stills
+    named relative to ../shared (nothing of ../shared is in the repository)."""
+    data = json.loads(TARGETS_JSON.read_text())
+    assert len(data["targets"]) >= 2
+    for t in data["targets"]:
+        assert t["file"].startswith("data/dashcam/")
+        poly = np.asarray(t["matte"], float)
+        x1, y1, x2, y2 = t["box"]
+        assert poly[:, 0].min() == x1 and poly[:, 0].max() == x2
+        assert poly[:, 1].min() == y1 and poly[:, 1].max() == y2
+        for lx1, ly1, lx2, ly2 in t["lamps"]:
+            assert x1 <= lx1 < lx2 <= x2 and y1 <= ly1 < ly2 <= y2
+    assert "MIT" in data["licence"]
+
+
+def test_without_shared_the_sensor_fails_with_one_line(tmp_path):
+    problem = shared_problem(tmp_path)
+    assert problem is not None and "\n" not in problem and str(tmp_path) in problem
+    with pytest.raises(UserError, match="needs the dashcam pictures"):
+        CameraSensor(RIG, CameraConfig(shared_dir=str(tmp_path)), SCFG)
+
+
+def test_a_run_without_shared_is_refused_before_anything_runs(tmp_path):
+    from hil.runner import BenchConfig, RunOptions, run
+
+    bench = BenchConfig(camera=CameraConfig(shared_dir=str(tmp_path / "nothing")))
+    with pytest.raises(UserError, match="needs the dashcam pictures"):
+        run(RunOptions(get_scenario("ccrs"), tmp_path / "out", sensor="camera", bench=bench,
+                       plot=False))
+    assert not (tmp_path / "out").exists()
+
+
+def _alpha_box(cs: CameraSensor, box, shape=(360, 640)):
+    got = cs.warp(box, shape)
+    (x0, y0, _, _), _, wa, _ = got
+    ys, xs = np.nonzero(wa > 0.5)
+    # the 0.5 level of a pixel-sampled edge: a pixel is inside when its centre is
+    return (x0 + xs.min(), y0 + ys.min(), x0 + xs.max() + 1, y0 + ys.max() + 1), got
+
+
+@needs_pictures
+@pytest.mark.parametrize("sprite", [0, 2])
+@pytest.mark.parametrize("range_m,lateral_m", [(6.0, 0.0), (12.0, 1.5), (25.0, -2.0),
+                                               (40.0, 0.0), (60.0, 3.5)])
+def test_the_composited_car_covers_the_projected_ground_truth_box(sprite, range_m, lateral_m):
+    """Issue 11: the composited box matches the projected ground truth within 2 px, at several
+    ranges and lateral offsets (the ground truth from hil.sensors, as the reports use it)."""
+    cs = CameraSensor(RIG, replace_cfg(sprite=sprite), SCFG)
+    ego, tgt = EgoState(0.0, 10.0), TargetState(0.0, range_m, lateral_m, 0.0, 0.0, False)
+    truth = [t for t in ObjectsSensor(SCFG, RIG).truth(ego, tgt) if t.camera_id == 1]
+    assert len(truth) == 1
+    drawn, _ = _alpha_box(cs, cs.rear_box(1, ego, tgt))
+    assert np.allclose(drawn, truth[0].xyxy, atol=2.0), (drawn, truth[0].xyxy)
+
+
+def replace_cfg(**kw) -> CameraConfig:
+    from dataclasses import replace
+
+    return replace(PLAIN, **kw)
+
+
+@needs_pictures
+def test_the_rendered_frame_changes_only_around_the_target():
+    """The picture itself: drawn with the target against drawn without it, every changed pixel
+    lies within the feather's reach (3 sigma) of the ground-truth box."""
+    cs = CameraSensor(RIG, PLAIN, SCFG)
+    ego = EgoState(0.0, 10.0)
+    tgt = TargetState(0.0, 15.0, 0.5, 0.0, 0.0, False)
+    with_car = cs.render(ego, tgt)[1].astype(int)
+    without = cs.render(ego, None)[1].astype(int)
+    ys, xs = np.nonzero(np.abs(with_car - without).max(axis=2) > 0)
+    (t,) = [t for t in ObjectsSensor(SCFG, RIG).truth(ego, tgt) if t.camera_id == 1]
+    reach = 3 * PLAIN.feather_px + 1
+    assert xs.min() >= t.xyxy[0] - reach and xs.max() + 1 <= t.xyxy[2] + reach
+    assert ys.min() >= t.xyxy[1] - reach and ys.max() + 1 <= t.xyxy[3] + reach
+    # and most of the box is car: the silhouette fills the box, the corners excepted
+    assert len(xs) > 0.7 * (t.xyxy[2] - t.xyxy[0]) * (t.xyxy[3] - t.xyxy[1])
+
+
+@needs_pictures
+@pytest.mark.parametrize("range_m", [8.0, 30.0])
+def test_the_matte_is_soft_and_not_a_rectangle(range_m):
+    cs = CameraSensor(RIG, CameraConfig(), SCFG)
+    ego, tgt = EgoState(0.0, 10.0), TargetState(0.0, range_m, 0.0, 0.0, 0.0, False)
+    box = cs.rear_box(1, ego, tgt)
+    (bx0, by0, bx1, by1), ((x0, y0, _, _), _, wa, _) = _alpha_box(cs, box)
+    # a soft edge: across the left and right edges on the middle row the matte takes values
+    # between 0.05 and 0.95 (a pasted rectangle jumps from 0 to 1)
+    row = wa[int((by0 + by1) / 2) - y0]
+    soft = (row > 0.05) & (row < 0.95)
+    mid = (bx0 + bx1) / 2 - x0
+    assert soft[:int(mid)].any() and soft[int(mid):].any()
+    # not a rectangle: the box's top corners (the roof is narrower than the body) are outside
+    for cx in (bx0, bx1 - 1):
+        assert wa[by0 - y0, cx - x0] < 0.2
+    # yet its middle is solid car
+    assert wa[int((by0 + by1) / 2) - y0, int(mid)] > 0.99
+
+
+@needs_pictures
+@pytest.mark.parametrize("sprite", [0, 1, 2])
+def test_lit_lamps_differ_from_lamps_off_in_the_lamp_regions(sprite):
+    cfg = replace_cfg(sprite=sprite, lamp_glow=0.6)
+    cs = CameraSensor(RIG, cfg, SCFG)
+    ego = EgoState(0.0, 10.0)
+    off = cs.render(ego, TargetState(0.0, 10.0, 0.0, 0.0, 0.0, False))[1].astype(float)
+    on = cs.render(ego, TargetState(0.0, 10.0, 0.0, 0.0, 0.0, True))[1].astype(float)
+    box = cs.rear_box(1, ego, TargetState(0.0, 10.0, 0.0, 0.0, 0.0, True))
+    (x0, y0, x1, y1), _, wa, wl = cs.warp(box, off.shape[:2])
+    lamp = np.zeros(off.shape[:2], bool)
+    lamp[y0:y1, x0:x1] = wl > 0.7
+    assert lamp.sum() > 20
+    red_gain = on[lamp][:, 2].mean() - off[lamp][:, 2].mean()
+    assert red_gain > 40  # brighter red
+    sat_on = on[lamp][:, 2] - on[lamp][:, :2].max(axis=1)
+    sat_off = off[lamp][:, 2] - off[lamp][:, :2].max(axis=1)
+    assert sat_on.mean() > sat_off.mean() + 20  # more saturated
+    # the rest of the car is the same: its lower part (bumper) lies beyond the glow
+    u1, v1, u2, v2 = box
+    low = np.zeros_like(lamp)
+    low[int(v2 - 0.15 * (v2 - v1)):int(v2) - 1, int(u1 + 0.3 * (u2 - u1)):int(u2 - 0.3 * (u2 - u1))] = True
+    assert np.abs(on[low] - off[low]).max() < 3
+    # and a glow: just outside the lamp rectangles the frame is redder than with lamps off
+    near = np.zeros_like(lamp)
+    near[y0:y1, x0:x1] = (wl > 0.02) & (wl < 0.3)
+    assert (on[near][:, 2] - off[near][:, 2]).mean() > 2
+
+
+@needs_pictures
+def test_noise_makes_every_frame_new_for_the_freeze_detector():
+    cs = CameraSensor(RIG, CameraConfig(), SCFG)
+    ego, tgt = EgoState(0.0, 10.0), TargetState(0.0, 20.0, 0.0, 0.0, 0.0, False)
+    a, b = cs.render(ego, tgt), cs.render(ego, tgt)
+    assert all((x != y).any() for x, y in zip(a, b))
+    noise = a[1].astype(float) - b[1].astype(float)
+    assert 1.0 < noise.std() / math.sqrt(2) < 4.0  # about noise_sigma = 2 grey levels
+
+
+@needs_pictures
+@pytest.mark.skipif(importlib.util.find_spec("onnxruntime") is None or not MODEL.is_file(),
+                    reason="needs onnxruntime and ../shared/models/yolox_nano_416.onnx")
+def test_closed_loop_through_the_real_detector(tmp_path):
+    """CCRs 20 km/h from TTC 2.5 s, 10 frames/s: YOLOX reads the composited frames, the target is
+    found at its starting range, the brake avoids the collision, and the report carries the
+    detection quality by range bin."""
+    from hil.runner import BenchConfig, RunOptions, run
+
+    scn = apply_overrides(get_scenario("ccrs"), ["ego_speed_kmh=20", "ttc_start_s=2.5"])
+    bench = BenchConfig(sensor=SensorConfig(fps_hz=10.0))
+    rep = run(RunOptions(scn, tmp_path, sensor="camera", bench=bench, plot=False))
+    assert rep["detector"].startswith("yolox") and "far field" in rep["detector"]
+    assert rep["outcome"] == "avoided"
+    dq = rep["detection_quality"]
+    assert dq["first_detected_range_m"] is not None
+    assert dq["first_detected_range_m"] >= 0.95 * scn.start_gap_m - 1.0
+    b = dq["bins"]["10-20m"]
+    assert b["truths"] > 5 and b["recall"] >= 0.9 and b["mean_iou"] > 0.7

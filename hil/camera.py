@@ -12,7 +12,8 @@ What a frame is made of, per camera tile:
   (``background`` in :data:`TARGETS_JSON`), scaled to the tile width and shifted so its horizon
   row and ego-lane centre land on the calibration's horizon and optical centre (its ground plane
   measured by hand: lane 3.7 m wide spans 545 px 180 px below the horizon, a camera 1.22 m up,
-  against the rig's 1.30 m). Side cameras (and ``camera.background=render``): the rendered road
+  against the rig's 1.30 m); a real car far down the road in that still is inpainted away
+  (``erase``). Side cameras (and ``camera.background=render``): the rendered road
   of :mod:`hil.render`.
 * **The target**: a real vehicle rear cut out of the MIT-licensed dashcam stills
   (``../shared/data/dashcam/``; the boxes, silhouettes and lamp rectangles are annotated by hand
@@ -174,7 +175,13 @@ def load_sprites(shared_dir: str | Path, annotation: Path = TARGETS_JSON) -> tup
         under = img[int(y2) + 1:int(y2) + 7, int(x1):int(x2)]
         sprites.append(Sprite(t["name"], levels, bx, float(_luma(under).mean())))
     bg = data["background"]
-    return sprites, {"image": picture(bg["file"]), "horizon_v_px": float(bg["horizon_v_px"]),
+    still = picture(bg["file"]).copy()
+    if bg.get("erase"):  # real cars in the still that are not the target: inpainted away
+        mask = np.zeros(still.shape[:2], np.uint8)
+        for x1, y1, x2, y2 in bg["erase"]:
+            mask[int(y1):int(y2), int(x1):int(x2)] = 255
+        still = cv2.inpaint(still, mask, 5, cv2.INPAINT_TELEA)
+    return sprites, {"image": still, "horizon_v_px": float(bg["horizon_v_px"]),
                      "lane_center_u_px": float(bg["lane_center_u_px"])}
 
 

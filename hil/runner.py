@@ -357,6 +357,13 @@ class _Bench:
             if (cam0.width_px, cam0.height_px) != (s.tile_width_px, s.tile_height_px) \
             else app.calibration
         self.backend = PerceptionBackend.from_config(app, s.fps_hz, scorer=self.opts.scorer)
+        if (cam0.width_px, cam0.height_px) != (s.tile_width_px, s.tile_height_px):
+            # the sensor's tiles (--bench sensor.tile_width_px) are what perception sees: boxes
+            # without a frame (objects) are read against the rig at that size, not [cameras]'
+            b = self.backend
+            self.backend = PerceptionBackend(self.rig, s.fps_hz, b.scorer, tracker=app.tracker,
+                                             motion=app.motion, brakelight=app.brakelight,
+                                             risk=app.risk, classes=app.detector)
         self.world = World(self.opts.scenario)
         self.end = _End(self.opts.scenario, self.bench, self.world)
         self.vehicle = VehicleNode(self.veh_bus, self.db, hold_s=self.bench.vehicle_hold_s)

@@ -187,3 +187,18 @@ def test_closed_loop_through_the_real_detector(tmp_path):
     assert dq["first_detected_range_m"] >= 0.95 * scn.start_gap_m - 1.0
     b = dq["bins"]["10-20m"]
     assert b["truths"] > 5 and b["recall"] >= 0.9 and b["mean_iou"] > 0.7
+
+
+def test_the_objects_sensor_at_another_tile_size_sees_the_same_target(tmp_path):
+    """--bench sensor.tile_width_px=1280 (the camera sensor's far-field resolution, and the
+    objects sensor beside it in a camera sweep): perception reads the boxes against the rig at
+    that size, not the config's 640x360 (which dropped every box as outside the tiles)."""
+    from hil.runner import BenchConfig, RunOptions, run
+
+    scn = apply_overrides(get_scenario("ccrs"), ["ego_speed_kmh=20", "ttc_start_s=2.5"])
+    out = {}
+    for w, h in ((640, 360), (1280, 720)):
+        bench = BenchConfig(sensor=SensorConfig(tile_width_px=w, tile_height_px=h))
+        out[w] = run(RunOptions(scn, tmp_path / str(w), bench=bench, plot=False))
+    assert out[640]["outcome"] == out[1280]["outcome"] == "avoided"
+    assert out[1280]["first_brake_ttc_s"] == pytest.approx(out[640]["first_brake_ttc_s"], abs=0.1)

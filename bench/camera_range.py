@@ -117,7 +117,7 @@ def main() -> int:
         return 2
     ranges = [float(x) for x in np.arange(5.0, 80.0 + 1e-9, a.step)]
     laterals = [float(v) for v in a.lateral.split(",")]
-    fars = {"on": [True], "off": [False], "both": [False, True]}[a.far_field]
+    fars = {"on": [True], "off": [False], "both": [True, False]}[a.far_field]
     out = []
     t0 = time.perf_counter()
     for tiles in a.tiles.split(","):

@@ -65,7 +65,7 @@ def measure(w: int, h: int, far: bool, ranges, laterals, png: str | None = None)
                         if lo <= rng < hi:
                             b.add(next(iter(x for x in one.bins.values() if x.truths
                                             or x.detections), _Bin()))
-                    if png and sp == 0 and not y and r in (12.5, 30.0) and lamps == (r < 20):
+                    if png and sp == 0 and not y and r in (15.0, 40.0) and lamps == (r < 20):
                         _save_png(png, frame, d, w, h, r, lamps)
     rep = q.report()
     rep["issue_bins"] = {f"{lo:g}-{min(hi, 80):g}m": b.report() for (lo, hi), b in issue.items()}
@@ -87,18 +87,21 @@ def _save_png(path, frame, dets, w, h, r, lamps) -> None:
         if c != 1:
             continue
         x1, y1, x2, y2 = (int(round(v)) for v in (b[0] - w, b[1], b[2] - w, b[3]))
-        cv2.rectangle(img, (x1, y1), (x2, y2), (0, 255, 0), 1)
-        cv2.putText(img, f"{n} {s:.2f}", (x1, max(y1 - 4, 10)), cv2.FONT_HERSHEY_SIMPLEX, 0.4,
-                    (0, 255, 0), 1, cv2.LINE_AA)
-    cv2.putText(img, f"{r:g} m, brake lamps {'lit' if lamps else 'off'}", (8, 18),
-                cv2.FONT_HERSHEY_SIMPLEX, 0.5, (255, 255, 255), 1, cv2.LINE_AA)
+        fs = h / 360
+        cv2.rectangle(img, (x1, y1), (x2, y2), (0, 255, 0), max(1, int(fs)))
+        cv2.putText(img, f"{n} {s:.2f}", (x1, max(y1 - 4, 10)), cv2.FONT_HERSHEY_SIMPLEX,
+                    0.4 * fs, (0, 255, 0), max(1, int(fs)), cv2.LINE_AA)
+    fs = h / 360
+    cv2.putText(img, f"{r:g} m, brake lamps {'lit' if lamps else 'off'}",
+                (int(0.21 * w), int(0.3 * h + 22 * fs)), cv2.FONT_HERSHEY_SIMPLEX, 0.55 * fs,
+                (255, 255, 255), max(1, int(fs)), cv2.LINE_AA)
     _PNG.append(img)
-    if len(_PNG) == 2:
-        out = np.hstack(_PNG)
-        if out.shape[1] > 1280:
-            out = cv2.resize(out, (1280, int(out.shape[0] * 1280 / out.shape[1])),
-                             interpolation=cv2.INTER_AREA)
-        cv2.imwrite(path, out, [cv2.IMWRITE_PNG_COMPRESSION, 9])
+    if len(_PNG) == 2:  # the road ahead of each frame, side by side, small
+        x0, x1 = int(0.2 * w), int(0.8 * w)
+        y0, y1 = int(0.3 * h), int(0.75 * h)
+        cut = [cv2.resize(p[y0:y1, x0:x1], (440, int(440 * (y1 - y0) / (x1 - x0))),
+                          interpolation=cv2.INTER_AREA) for p in _PNG]
+        cv2.imwrite(path, np.hstack(cut), [cv2.IMWRITE_PNG_COMPRESSION, 9])
 
 
 def main() -> int:

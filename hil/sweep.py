@@ -332,23 +332,13 @@ def run_sweep(name: str, out_dir: Path, *, jobs: int = 2, scorer: str = "ttc",
               only: list[str] | None = None, engine: str = "pool", address: str | None = None,
               resume: bool = False, beside_objects: bool = True) -> dict:
     """Run the suite; write results.jsonl, summary.json, summary.png under ``out_dir``; return the
-    summary. Ctrl-C: :class:`SweepInterrupted` carrying the summary of what finished.
-
-    ``sensor="camera"`` (with ``beside_objects``): the same runs with the objects sensor and the
-    same bench settings follow under ``out_dir/objects/``, and ``summary["beside_objects"]`` and
-    ``out_dir/beside_objects.md`` put the two sensors' outcomes side by side."""
+    summary. Ctrl-C: :class:`SweepInterrupted` carrying the summary of what finished. Camera
+    sweeps also run the objects sensor on the same runs (:func:`_beside_objects`)."""
     from hil.runner import make_out_dir
 
     if engine not in ENGINES:
         raise UserError(f"--engine must be one of {', '.join(ENGINES)}, got '{engine}'")
-    if sensor == "camera":  # the dashcam pictures, before anything runs (one line)
-        from hil.camera import CameraConfig, shared_problem
-
-        shared = ((bench_data or {}).get("camera") or {}).get("shared_dir",
-                                                              CameraConfig().shared_dir)
-        problem = shared_problem(shared)
-        if problem:
-            raise UserError(problem)
+    _check_camera(sensor, bench_data)  # the dashcam pictures, before anything runs
     specs = plan(name, bench_data)
     if only:
         specs = select_only(name, specs, only)  # every prefix must name a run, before anything runs
@@ -414,13 +404,32 @@ def run_sweep(name: str, out_dir: Path, *, jobs: int = 2, scorer: str = "ttc",
         obj = run_sweep(name, out_dir / "objects", jobs=jobs, scorer=scorer, sensor="objects",
                         config_data=config_data, bench_data=bench_data, plots=False,
                         progress=False, only=only, engine=engine, address=address, resume=resume)
-        rows, md = beside_table(obj["runs"], summary["runs"])
-        summary["beside_objects"] = {"summary": str(out_dir / "objects" / "summary.json"),
-                                     "wall_time_s": obj["wall_time_s"],
-                                     "totals": obj["totals"], "rows": rows}
-        (out_dir / "beside_objects.md").write_text(md + "\n")
-        (out_dir / "summary.json").write_text(json.dumps(summary, indent=2) + "\n")
+        _beside_objects(out_dir, summary, obj)
     return summary
+
+
+def _check_camera(sensor: str, bench_data: dict | None) -> None:
+    """--sensor camera without its pictures: one line before anything runs."""
+    if sensor != "camera":
+        return
+    from hil.camera import CameraConfig, shared_problem
+
+    shared = ((bench_data or {}).get("camera") or {}).get("shared_dir", CameraConfig().shared_dir)
+    problem = shared_problem(shared)
+    if problem:
+        raise UserError(problem)
+
+
+def _beside_objects(out_dir: Path, summary: dict, obj: dict) -> None:
+    """A camera sweep (``beside_objects``): the same runs with the objects sensor and the same
+    bench settings ran under ``out_dir/objects/``; ``summary["beside_objects"]`` and
+    ``out_dir/beside_objects.md`` put the two sensors' outcomes side by side."""
+    rows, md = beside_table(obj["runs"], summary["runs"])
+    summary["beside_objects"] = {"summary": str(out_dir / "objects" / "summary.json"),
+                                 "wall_time_s": obj["wall_time_s"], "totals": obj["totals"],
+                                 "rows": rows}
+    (out_dir / "beside_objects.md").write_text(md + "\n")
+    (out_dir / "summary.json").write_text(json.dumps(summary, indent=2) + "\n")
 
 
 def _finish(name, out_dir: Path, st: _State, jobs_list, wall_s: float, interrupted: bool, *,

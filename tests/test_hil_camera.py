@@ -203,3 +203,28 @@ def test_the_objects_sensor_at_another_tile_size_sees_the_same_target(tmp_path):
     assert out[640]["outcome"] == out[1280]["outcome"] == "avoided"
     # (the brake comes at another TTC: box noise and the tracker's gates are in pixels)
     assert out[1280]["first_brake_ttc_s"] is not None and out[1280]["min_gap_m"] > 0.2
+
+
+def test_a_camera_sweep_without_shared_is_one_line_before_anything_runs(tmp_path):
+    from hil.sweep import run_sweep
+
+    with pytest.raises(UserError, match="needs the dashcam pictures"):
+        run_sweep("euro-ncap", tmp_path / "sw", sensor="camera", only=["ccrs-10kmh-100pct"],
+                  bench_data={"camera": {"shared_dir": str(tmp_path / "none")}}, progress=False)
+    assert not (tmp_path / "sw").exists()
+
+
+def test_the_cli_says_what_is_missing_in_one_line(tmp_path):
+    import os
+    import subprocess
+    import sys
+    from pathlib import Path
+
+    repo = Path(__file__).resolve().parents[1]
+    env = {**os.environ, "PYTHONPATH": str(repo)}
+    p = subprocess.run([sys.executable, "-m", "vcas", "hil", "run", "ccrs", "--sensor", "camera",
+                        "--bench", f"camera.shared_dir={tmp_path}", "--out", str(tmp_path / "o")],
+                       capture_output=True, text=True, env=env, timeout=120)
+    assert p.returncode == 2, p.stderr
+    lines = p.stderr.strip().splitlines()
+    assert len(lines) == 1 and "needs the dashcam pictures" in lines[0] and not p.stdout

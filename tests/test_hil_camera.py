@@ -172,13 +172,13 @@ def test_noise_makes_every_frame_new_for_the_freeze_detector():
 @pytest.mark.skipif(importlib.util.find_spec("onnxruntime") is None or not MODEL.is_file(),
                     reason="needs onnxruntime and ../shared/models/yolox_nano_416.onnx")
 def test_closed_loop_through_the_real_detector(tmp_path):
-    """CCRs 20 km/h from TTC 2.5 s, 10 frames/s: YOLOX reads the composited frames, the target is
-    found at its starting range, the brake avoids the collision, and the report carries the
-    detection quality by range bin."""
+    """CCRs 30 km/h from TTC 2.5 s (20.8 m), 15 frames/s on 1280x720 tiles (the README's sweep
+    setting): YOLOX reads the composited frames, the target is found at its starting range, the
+    brake avoids the collision, and the report carries the detection quality by range bin."""
     from hil.runner import BenchConfig, RunOptions, run
 
-    scn = apply_overrides(get_scenario("ccrs"), ["ego_speed_kmh=20", "ttc_start_s=2.5"])
-    bench = BenchConfig(sensor=SensorConfig(fps_hz=10.0))
+    scn = apply_overrides(get_scenario("ccrs"), ["ego_speed_kmh=30", "ttc_start_s=2.5"])
+    bench = BenchConfig(sensor=SensorConfig(fps_hz=15.0, tile_width_px=1280, tile_height_px=720))
     rep = run(RunOptions(scn, tmp_path, sensor="camera", bench=bench, plot=False))
     assert rep["detector"].startswith("yolox") and "far field" in rep["detector"]
     assert rep["outcome"] == "avoided"

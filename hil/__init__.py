@@ -5,6 +5,8 @@
     hil.sensors    objects sensor: 3D box -> calibrated rig -> Detections (noise, dropout, latency)
     hil.render     synthetic camera frames (road, target rear, tail lamps) for --sensor render
     hil.oracle     the detector used on rendered frames (projected ground truth)
+    hil.camera     --sensor camera: real car photos composited on a real road, for a real detector
+    hil.detection_quality  recall / precision / IoU by range bin against the ground truth
     hil.faults     --fault parsing, the TapBus proxy in front of the gateway, the second sender
     hil.trace      the recorder: trace file with simulated time, counts, E2E check
     hil.clock      the one clock: a scheduler that steps nodes from due event to due event

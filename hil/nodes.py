@@ -206,7 +206,8 @@ class Camera(_Node):
             dets = self.sensor.detections(truths, t_s, self.index) if self.detector is None \
                 else Detections.empty(t_s, self.index)
             self._last = (truths, images, dets)
-        self.ranges[self.index] = math.hypot(max(tgt.x_m - ego.x_m, 0.0), tgt.y_m)
+        if self.renderer is not None:  # pixels: perception scores the detector by range
+            self.ranges[self.index] = math.hypot(max(tgt.x_m - ego.x_m, 0.0), tgt.y_m)
         dropout = faults.detector_dropout(t_s)
         self.line.put(t_s + self.cfg.latency_s, (t_s, self.index, truths, images, dets, dropout))
 

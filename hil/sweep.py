@@ -209,7 +209,9 @@ def code_fingerprint() -> str:
     h = hashlib.sha256()
     for d in _CODE_DIRS:
         for p in sorted((root / d).rglob("*")):
-            if p.suffix in (".py", ".dbc") and p.is_file():
+            # (and the camera sensor's annotation, hil/data/*.json)
+            if (p.suffix in (".py", ".dbc") or (p.suffix == ".json" and p.parent.name == "data"
+                                                and d == "hil")) and p.is_file():
                 h.update(str(p.relative_to(root)).encode() + b"\0" + p.read_bytes() + b"\0")
     return h.hexdigest()[:16]
 

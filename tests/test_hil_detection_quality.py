@@ -128,3 +128,22 @@ def test_the_sweep_table_puts_both_sensors_of_a_run_side_by_side():
     assert rows[0]["outcome_objects"] == "avoided" and rows[0]["outcome_camera"] == "collision"
     line = md.splitlines()[2]
     assert line == "| ccrs-10 | avoided | 0.0 | 1.20 | - | collision | 7.5 | 0.40 | - | 12.0 |"
+
+
+def test_a_render_run_reports_the_oracle_s_detection_quality_and_objects_none(tmp_path):
+    """Every sensor where a detector reads pixels carries it in report.json; the objects sensor
+    (no pixels, no detector) does not."""
+    from hil.runner import RunOptions, run
+    from hil.scenarios import apply_overrides, get_scenario
+
+    scn = apply_overrides(get_scenario("ccrs"), ["ego_speed_kmh=20", "ttc_start_s=2.5"])
+    rep = run(RunOptions(scn, tmp_path / "r", sensor="render", plot=False))
+    dq = rep["detection_quality"]
+    assert dq["frames"] == rep["perception_frames"]
+    b = dq["bins"]["10-20m"]
+    # the oracle: the objects sensor's boxes (0.5 px + 0.5 % noise, 2 % dropouts) on the truth
+    assert b["truths"] > 10 and b["recall"] >= 0.9 and b["precision"] == 1.0
+    assert b["mean_iou"] > 0.9
+    assert dq["first_detected_range_m"] == pytest.approx(scn.start_gap_m, abs=0.5)
+    rep = run(RunOptions(scn, tmp_path / "o", sensor="objects", plot=False))
+    assert "detection_quality" not in rep

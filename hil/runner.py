@@ -62,6 +62,7 @@ from dbc import load_database
 from dbc.secoc_link import KINDS
 from hil import nodes as N
 from hil.bus import BenchError, BusSpec, open_bench_bus, parse_bus
+from hil.camera import CameraConfig, shared_problem
 from hil.clock import Pacer, Scheduler, SimClock
 from hil.attackers import Attacker
 from hil.faults import FaultPlan, RogueSender, TapBus
@@ -79,7 +80,7 @@ __all__ = ["BenchConfig", "BenchError", "BusSpec", "RunInterrupted", "RunOptions
 
 log = logging.getLogger(__name__)
 
-SENSORS = ("objects", "render")
+SENSORS = ("objects", "render", "camera")
 SCORERS = ("ttc", "paper")
 
 
@@ -126,6 +127,7 @@ class BenchConfig:
     pwm_brake_max_decel_mps2: float = 10.0  # deceleration at 100 % duty (linear in the duty)
     tyre_limit_mps2: float = 10.0  # ego: max(CAN, PWM) is capped here (= the ECU's saturation)
     sensor: SensorConfig = field(default_factory=SensorConfig)
+    camera: CameraConfig = field(default_factory=CameraConfig)  # --sensor camera (hil.camera)
 
     def __post_init__(self) -> None:
         if not 1e-4 <= self.step_s <= 0.005:
@@ -193,7 +195,7 @@ def run(opts: RunOptions) -> dict:
         # the nodes, in the order they fire within one instant (hil.nodes.RATES)
         b.faults = N.FaultSchedule(sched, b.bus, b.ecu_node, opts.faults.by_name("ecu-silent"))
         b.camera = N.Camera(opts.sensor, b.rig, bench.sensor, opts.faults, app.cameras, sched,
-                            b.world)
+                            b.world, bench.camera, app.detector)
         b.perception = N.Perception(b.camera, b.backend, b.supervisor,
                                     (bench.sensor.tile_width_px, bench.sensor.tile_height_px))
         b.gateway = b.every(N.Gateway(b.supervisor))
@@ -236,6 +238,10 @@ def _check(opts: RunOptions):
     problem = trace_name_problem(opts.trace_name)
     if problem:
         raise UserError(f"--trace {problem}")
+    if opts.sensor == "camera":
+        problem = shared_problem(opts.bench.camera.shared_dir)
+        if problem:
+            raise UserError(problem)
     from vcas.config import AppConfig
 
     app = opts.app_config if opts.app_config is not None else AppConfig()
@@ -418,6 +424,13 @@ class _Bench:
             if (cam0.width_px, cam0.height_px) != (s.tile_width_px, s.tile_height_px) \
             else app.calibration
         self.backend = PerceptionBackend.from_config(app, s.fps_hz, scorer=self.opts.scorer)
+        if (cam0.width_px, cam0.height_px) != (s.tile_width_px, s.tile_height_px):
+            # the sensor's tiles (--bench sensor.tile_width_px) are what perception sees: boxes
+            # without a frame (objects) are read against the rig at that size, not [cameras]'
+            b = self.backend
+            self.backend = PerceptionBackend(self.rig, s.fps_hz, b.scorer, tracker=app.tracker,
+                                             motion=app.motion, brakelight=app.brakelight,
+                                             risk=app.risk, classes=app.detector)
         self.world = World(self.opts.scenario)
         self.end = _End(self.opts.scenario, self.bench, self.world)
         veh_secoc = None
@@ -541,6 +554,8 @@ class _Bench:
         report["faults_not_fired"] = opts.faults.not_fired(self.t_end, armed)
         report["realtime_slip_s"] = round(self.pacer.slipped_s, 4) if self.realtime else None
         report["detector"] = self.camera.detector_name
+        if self.perception.quality is not None:  # a detector read pixels (hil.detection_quality)
+            report["detection_quality"] = self.perception.quality.report()
         return report
 
     def secoc_report(self) -> dict:

@@ -62,6 +62,7 @@ import time
 from dataclasses import dataclass, field
 from pathlib import Path
 
+from hil.detection_quality import beside_table, pool
 from hil.scenarios import Scenario, euro_ncap_matrix
 from hil.sweep_engines import ENGINES, execute
 from hil.sweep_plots import write_robustness_plot, write_summary_plot
@@ -179,6 +180,9 @@ def _row(rep: dict) -> dict:
     row.update(ego_speed_kmh=p["ego_speed_kmh"], target_speed_kmh=p["target_speed_kmh"],
                overlap_pct=p["overlap_pct"], gap_m=p["gap_m"],
                target_accel_mps2=p["target_accel_mps2"])
+    dq = rep.get("detection_quality")  # only where a detector read pixels (render, camera)
+    if dq is not None:
+        row.update(first_detected_range_m=dq["first_detected_range_m"], detection_quality=dq)
     return row
 
 
@@ -225,7 +229,9 @@ def code_fingerprint() -> str:
     h = hashlib.sha256()
     for d in _CODE_DIRS:
         for p in sorted((root / d).rglob("*")):
-            if p.suffix in (".py", ".dbc") and p.is_file():
+            # (and the camera sensor's annotation, hil/data/*.json)
+            if (p.suffix in (".py", ".dbc") or (p.suffix == ".json" and p.parent.name == "data"
+                                                and d == "hil")) and p.is_file():
                 h.update(str(p.relative_to(root)).encode() + b"\0" + p.read_bytes() + b"\0")
     return h.hexdigest()[:16]
 
@@ -346,13 +352,15 @@ def run_sweep(name: str, out_dir: Path, *, jobs: int = 2, scorer: str = "ttc",
               sensor: str = "objects", config_data: dict | None = None,
               bench_data: dict | None = None, plots: bool = False, progress: bool = True,
               only: list[str] | None = None, engine: str = "pool", address: str | None = None,
-              resume: bool = False) -> dict:
+              resume: bool = False, beside_objects: bool = True) -> dict:
     """Run the suite; write results.jsonl, summary.json, summary.png under ``out_dir``; return the
-    summary. Ctrl-C: :class:`SweepInterrupted` carrying the summary of what finished."""
+    summary. Ctrl-C: :class:`SweepInterrupted` carrying the summary of what finished. Camera
+    sweeps also run the objects sensor on the same runs (:func:`_beside_objects`)."""
     from hil.runner import make_out_dir
 
     if engine not in ENGINES:
         raise UserError(f"--engine must be one of {', '.join(ENGINES)}, got '{engine}'")
+    _check_camera(sensor, bench_data)  # the dashcam pictures, before anything runs
     specs = plan(name, bench_data)
     if only:
         specs = select_only(name, specs, only)  # every prefix must name a run, before anything runs
@@ -418,7 +426,36 @@ def run_sweep(name: str, out_dir: Path, *, jobs: int = 2, scorer: str = "ttc",
             signal.signal(signal.SIGINT, sigint)  # a second Ctrl-C meant "now" until here
     if interrupted:
         raise SweepInterrupted(summary)
+    if sensor == "camera" and beside_objects:
+        obj = run_sweep(name, out_dir / "objects", jobs=jobs, scorer=scorer, sensor="objects",
+                        config_data=config_data, bench_data=bench_data, plots=False,
+                        progress=False, only=only, engine=engine, address=address, resume=resume)
+        _beside_objects(out_dir, summary, obj)
     return summary
+
+
+def _check_camera(sensor: str, bench_data: dict | None) -> None:
+    """--sensor camera without its pictures: one line before anything runs."""
+    if sensor != "camera":
+        return
+    from hil.camera import CameraConfig, shared_problem
+
+    shared = ((bench_data or {}).get("camera") or {}).get("shared_dir", CameraConfig().shared_dir)
+    problem = shared_problem(shared)
+    if problem:
+        raise UserError(problem)
+
+
+def _beside_objects(out_dir: Path, summary: dict, obj: dict) -> None:
+    """A camera sweep (``beside_objects``): the same runs with the objects sensor and the same
+    bench settings ran under ``out_dir/objects/``; ``summary["beside_objects"]`` and
+    ``out_dir/beside_objects.md`` put the two sensors' outcomes side by side."""
+    rows, md = beside_table(obj["runs"], summary["runs"])
+    summary["beside_objects"] = {"summary": str(out_dir / "objects" / "summary.json"),
+                                 "wall_time_s": obj["wall_time_s"], "totals": obj["totals"],
+                                 "rows": rows}
+    (out_dir / "beside_objects.md").write_text(md + "\n")
+    (out_dir / "summary.json").write_text(json.dumps(summary, indent=2) + "\n")
 
 
 def _finish(name, out_dir: Path, st: _State, jobs_list, wall_s: float, interrupted: bool, *,
@@ -438,6 +475,9 @@ def _finish(name, out_dir: Path, st: _State, jobs_list, wall_s: float, interrupt
         from hil.fault_suite import write_tables
 
         summary["fault_table"] = write_tables(out_dir, rows)
+    dq = pool([r.get("detection_quality") for r in rows])
+    if dq is not None:  # pooled over the runs (hil.detection_quality)
+        summary["detection_quality"] = dq
     summary["runs"] = rows
     (out_dir / "summary.json").write_text(json.dumps(summary, indent=2) + "\n")
     if rows and not faults:  # the fault suite's summary is its table (faults.md)

@@ -120,9 +120,11 @@ def add_subparser(subparsers) -> argparse.ArgumentParser:
 def _common(p: argparse.ArgumentParser) -> None:
     p.add_argument("--scorer", default="ttc", choices=("ttc", "paper"),
                    help="risk scorer of the perception back end (default: ttc)")
-    p.add_argument("--sensor", default="objects", choices=("objects", "render"),
+    p.add_argument("--sensor", default="objects", choices=("objects", "render", "camera"),
                    help="objects: projected 3D boxes -> Detections; render: synthetic frames -> "
-                        "stitch -> oracle detector -> brake-light analysis on pixels")
+                        "stitch -> oracle detector -> brake-light analysis on pixels; camera: "
+                        "real car photos composited on a real road -> the real detector "
+                        "(yolox, ../shared; --bench camera.KEY=VALUE)")
     p.add_argument("--config", type=Path, default=None, metavar="FILE",
                    help="vcas TOML config ([risk], [policy], [supervisor], [tracker], ...)")
     p.add_argument("--param", action="append", default=[], metavar="SECTION.KEY=VALUE",
@@ -242,6 +244,10 @@ def _run(args) -> int:
         print(json.dumps(rep, indent=2))
     else:
         print(outcome_line(rep))
+        if rep.get("detection_quality") is not None:
+            dq = rep["detection_quality"]
+            print(quality_line({**dq, "runs": 1,
+                                "first_detected_range_m_median": dq["first_detected_range_m"]}))
     return 0
 
 
@@ -278,7 +284,30 @@ def _sweep(args) -> int:
         print(json.dumps(summary, indent=2))
     else:
         print(sweep_line(summary, args, out) + ".")
+        dq = summary.get("detection_quality")
+        if dq is not None:
+            print(quality_line(dq))
+        if "beside_objects" in summary:
+            print(f"\nthe same runs with the objects sensor ({out / 'objects'}, "
+                  f"{summary['beside_objects']['wall_time_s']:.1f} s) beside the camera's "
+                  f"({out / 'beside_objects.md'}):\n")
+            print((out / "beside_objects.md").read_text().rstrip())
     return 1 if summary["totals"]["errors"] else 0
+
+
+def quality_line(dq: dict) -> str:
+    """Detection quality (pooled) in one line: recall / precision / mean IoU per range bin."""
+    parts = []
+    for name, b in dq["bins"].items():
+        if not b["truths"] and not b["detections"]:
+            continue
+        f = (lambda v: "-" if v is None else f"{v:.2f}")
+        parts.append(f"{name} recall {f(b['recall'])} precision {f(b['precision'])} "
+                     f"IoU {f(b['mean_iou'])} ({b['truths']} boxes)")
+    first = dq.get("first_detected_range_m_median")
+    return (f"detection quality at IoU {dq['iou_match']}: " + "; ".join(parts)
+            + (f"; target first detected at {first:.1f} m (median of {dq['runs']} runs)"
+               if first is not None else "; target never detected"))
 
 
 def sweep_line(summary: dict, args, out: Path) -> str:

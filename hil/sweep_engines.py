@@ -24,6 +24,7 @@ back here). Ctrl-C cancels every task not finished.
 """
 from __future__ import annotations
 
+import logging
 import multiprocessing
 import multiprocessing.connection
 import os
@@ -100,6 +101,9 @@ def _kill(proc) -> None:
 def _worker_main(conn, work) -> None:
     """A pool worker: job in, row out, until the pipe closes or says None."""
     signal.signal(signal.SIGINT, signal.SIG_IGN)  # the parent decides what an interrupt means
+    # the gateway's log lines of one run (a foreign sender seen, ...) would interleave with the
+    # progress bar of every other run; each run's report.json records them (state_changes)
+    logging.getLogger().addHandler(logging.NullHandler())
     while True:
         try:
             item = conn.recv()

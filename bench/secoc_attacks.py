@@ -2,7 +2,10 @@
 run, and with ``--markdown`` the README's table.
 
 Each attack of ``hil.attackers.ATTACK_FAULT_SPECS`` (and no attack) runs on CCRs 40 km/h and on
-fa-following-2s, with ``--bench secoc=false`` and ``secoc=true``. A false brake is the ECU braking
+fa-following-2s, with ``--bench secoc=false`` and ``secoc=true``; without SecOC twice: with the
+PWM brake module off (``pwm_brake=none``: what the attack does to the CAN channel alone) and in
+``backup`` (the bench's default: the PWM line brakes once the gateway says the CAN path is
+degraded). A false brake is the ECU braking
 the car (ACTUAL_DECEL > 0.5 m/s^2) in a case where nothing should brake; a lost AEB intervention
 a collision in an AEB case.
 
@@ -27,15 +30,21 @@ from hil.scenarios import apply_overrides, get_scenario  # noqa: E402
 CASES = (("CCRs 40", "ccrs", ["ego_speed_kmh=40"]), ("fa-following-2s", "fa-following-2s", []))
 
 
-def one(out: Path, label, name, sets, spec, secoc) -> dict:
+#: (SecOC, PWM brake module) of each attack's rows
+SETTINGS = ((False, "none"), (False, "backup"), (True, "backup"))
+
+
+def one(out: Path, label, name, sets, spec, secoc, pwm_brake="backup") -> dict:
     t0 = time.perf_counter()
     faults = [spec] if spec else []
-    d = out / f"{name}-{spec or 'none'}-{'on' if secoc else 'off'}".replace(":", "_")
+    d = out / f"{name}-{spec or 'none'}-{'on' if secoc else 'off'}-{pwm_brake}".replace(":", "_")
     rep = run(RunOptions(apply_overrides(get_scenario(name), sets), d, plot=False,
-                         faults=parse_faults(faults), bench=BenchConfig(secoc=secoc)))
+                         faults=parse_faults(faults),
+                         bench=BenchConfig(secoc=secoc, pwm_brake=pwm_brake)))
     ecu = (rep.get("secoc") or {}).get("ecu") or {}
     att = rep.get("attack") or {}
     return {"bench": "secoc_attacks", "case": label, "attack": spec or "none", "secoc": secoc,
+            "pwm_brake": pwm_brake, "braked_by": rep["brake_channels"]["braked_by"],
             "outcome": rep["outcome"], "collision": rep["collision"],
             "impact_speed_kmh": rep["impact_speed_kmh"],
             "max_actual_decel_mps2": rep["max_actual_decel_mps2"],
@@ -52,9 +61,9 @@ def one(out: Path, label, name, sets, spec, secoc) -> dict:
 
 
 def markdown(rows) -> str:
-    out = ["| case | attack | SecOC | outcome | max decel m/s^2 | final km/h | ECU states | "
-           "gateway fault | attack frames | ECU SecOC rejected |",
-           "|---|---|---|---|---|---|---|---|---|---|"]
+    out = ["| case | attack | SecOC | PWM brake | outcome | braked by | max decel m/s^2 | "
+           "final km/h | ECU states | gateway fault | attack frames | ECU SecOC rejected |",
+           "|---|---|---|---|---|---|---|---|---|---|---|---|"]
     for r in rows:
         what = r["outcome"]
         if r["false_brake"]:
@@ -65,7 +74,8 @@ def markdown(rows) -> str:
         if not r["fired"]:
             what += " (attack never armed)"
         rej = ", ".join(f"{k} {v}" for k, v in r["ecu_secoc_rejected"].items()) or "-"
-        out.append(f"| {r['case']} | `{r['attack']}` | {'on' if r['secoc'] else 'off'} | {what} | "
+        out.append(f"| {r['case']} | `{r['attack']}` | {'on' if r['secoc'] else 'off'} | "
+                   f"{r['pwm_brake']} | {what} | {r['braked_by'] or '-'} | "
                    f"{r['max_actual_decel_mps2']:g} | {r['ego_final_speed_kmh']:g} | "
                    f"{' '.join(r['ecu_states_seen'])} | {r['gateway_final_fault_code']} | "
                    f"{r['attack_frames']} | {rej if r['secoc'] else 'n/a'} |")
@@ -82,8 +92,8 @@ def main(argv=None) -> int:
         rows = []
         for label, name, sets in CASES:
             for spec in (None, *ATTACK_FAULT_SPECS):
-                for secoc in (False, True):
-                    r = one(out, label, name, sets, spec, secoc)
+                for secoc, pwm_brake in SETTINGS:
+                    r = one(out, label, name, sets, spec, secoc, pwm_brake)
                     rows.append(r)
                     print(json.dumps(r), flush=True)
         if args.markdown:

@@ -481,3 +481,112 @@ def test_property_warning_output_and_it_never_changes_the_brake(steps):
         assert cw.target_decel_mps2 == pytest.approx(cn.target_decel_mps2)
         assert cw.pwm_duty_pct == pytest.approx(cn.pwm_duty_pct)
         assert cw.mode >= cn.mode and (cw.mode == cn.mode or cw.mode is M.WARN)
+
+
+# -- tests added for surviving mutants (docs/mutation-report.md, actuation/policy.py) ------------
+# Exactly representable numbers (0.25, 0.125, ...) so that a boundary is hit exactly, not 1 ulp off.
+EXACT = dict(warn_confidence=0.25, prefill_confidence=0.5, brake_confidence=0.625,
+             full_confidence=0.75, hysteresis_confidence=0.0625)
+
+
+@pytest.mark.parametrize("changes", [
+    {"hysteresis_confidence": 0.0},  # no hysteresis at all
+    {**EXACT, "hysteresis_confidence": 0.125 - 2 ** -20},  # just below the smallest gap (0.125)
+    {"emergency_min_confidence": 0.0},
+    {"prefill_decel_mps2": 3.0},  # = partial_min_decel_mps2
+    {"partial_min_decel_mps2": 6.0},  # = partial_max_decel_mps2
+    {"partial_max_decel_mps2": 10.0},  # = full_decel_mps2
+    {"full_decel_mps2": MAX_DECEL_MPS2},  # the top of TARGET_DECEL
+    {"partial_min_decel_mps2": 0.5},  # any positive PARTIAL minimum
+    {"decel_rise_mps3": 0.5, "decel_fall_mps3": 0.5},  # slow ramps, still > 0
+    {"emergency_duty_pct": 80.0},  # the bottom of the FULL band (100 * full_confidence)
+    {"emergency_duty_pct": 100.0},
+    {"min_hold_s": 0.0, "future_tolerance_s": 0.0, "max_age_s": 0.01},
+    {"min_hold_s": 5.0, "future_tolerance_s": 0.1, "max_age_s": 1.0},
+])
+def test_config_accepts_every_limit_exactly_at_its_edge(changes):
+    cfg = dataclasses.replace(CFG, **changes)
+    assert all(getattr(cfg, k) == v for k, v in changes.items())
+
+
+@pytest.mark.parametrize("changes,message", [
+    ({"warn_confidence": 0.0, "hysteresis_confidence": 0.0}, "^thresholds must satisfy 0 < warn"),
+    ({"warn_confidence": 0.5, "hysteresis_confidence": 0.0}, "^thresholds must satisfy"),  # = prefill
+    ({"prefill_confidence": 0.6, "hysteresis_confidence": 0.0}, "^thresholds must satisfy"),  # = brake
+    ({"brake_confidence": 0.8, "hysteresis_confidence": 0.0}, "^thresholds must satisfy"),  # = full
+    ({**EXACT, "hysteresis_confidence": 0.125}, r"^hysteresis_confidence must lie in \[0, 0\.125\)"),
+    # the first gap is warn_confidence itself (distance from 0), not the prefill threshold
+    ({"warn_confidence": 0.04}, r"^hysteresis_confidence must lie in \[0, 0\.04\)"),
+    ({"decel_fall_mps3": 0.0}, "^decel_rise_mps3 and decel_fall_mps3 must be > 0, got 100.0, 0.0$"),
+    ({"decel_rise_mps3": 0.0}, "^decel_rise_mps3 and decel_fall_mps3 must be > 0"),
+    ({"full_decel_mps2": 5.0}, "^decelerations must satisfy 0 <= prefill_decel_mps2"),
+    ({"emergency_duty_pct": 79.5}, r"^emergency_duty_pct must lie in 80\.\.100 \(the FULL duty band\)"),
+    ({"emergency_duty_pct": 100.5}, r"^emergency_duty_pct must lie in 80\.\.100"),
+    ({"min_hold_s": -0.1}, r"^min_hold_s must be a number in 0\.\.5 s, got -0\.1$"),
+    ({"max_age_s": 2.0}, r"^max_age_s must be a number in 0\.01\.\.1 s, got 2\.0$"),
+    ({"future_tolerance_s": 0.5}, r"^future_tolerance_s must be a number in 0\.\.0\.1 s, got 0\.5$"),
+])
+def test_config_refuses_one_beyond_each_limit_with_its_own_message(changes, message):
+    with pytest.raises(ValueError, match=message):
+        dataclasses.replace(CFG, **changes)
+
+
+@pytest.mark.parametrize("field", [f.name for f in dataclasses.fields(PolicyConfig)
+                                   if f.name not in ("max_age_s", "future_tolerance_s", "min_hold_s")])
+@pytest.mark.parametrize("value", [True, "0.5", float("nan"), float("inf")])
+def test_config_names_a_non_number_field(field, value):
+    """A bool (even True == 1, a valid decel_rise_mps3), a string, NaN or inf is refused with
+    the field's own message, not a TypeError or a message about another field."""
+    with pytest.raises(ValueError, match=f"^{field} must be a finite number, got {value!r}"[:-1]):
+        dataclasses.replace(CFG, **{field: value})
+
+
+def test_age_exactly_max_age_is_still_fresh():
+    cfg = dataclasses.replace(CFG, max_age_s=0.25)
+    assert BrakePolicy(cfg).update(ra(0.7, 0.75), 1.0).mode is M.PARTIAL  # age exactly 0.25 s
+    assert BrakePolicy(cfg).update(ra(0.7, 0.75 - 2 ** -30), 1.0).mode is M.NONE
+
+
+@pytest.mark.parametrize("make,problem", [
+    (lambda t: None, "^no assessment$"),
+    (lambda t: RiskAssessment.invalid(t), "^invalid assessment$"),
+    (lambda t: ra(0.9, t + 0.5), "^assessment timestamp 0.500 s in the future$"),
+    (lambda t: ra(0.9, t - 0.5), r"^assessment stale \(0.500 s old > max_age_s 0.3\)$"),
+])
+def test_release_says_why_and_keeps_its_timestamp(make, problem):
+    import re
+    p = BrakePolicy()
+    assert p.last_problem is None  # nothing to report before the first update
+    cmd = p.update(make(10.0), 10.0)
+    assert re.match(problem, p.last_problem), p.last_problem
+    assert cmd.mode is M.NONE and cmd.timestamp_s == 10.0
+    good = p.update(ra(0.7, 10.1, ttc=1.25), 10.1)
+    assert p.last_problem is None  # good data clears the reason
+    assert good.timestamp_s == 10.1 and good.ttc_s == 1.25
+
+
+@pytest.mark.parametrize("now", [True, "1.0", float("inf"), float("nan")])
+def test_now_must_be_a_finite_number_with_its_message(now):
+    with pytest.raises(ValueError, match="^now_s must be a finite number, got "):
+        BrakePolicy().update(ra(0.7, 0.0), now)
+
+
+def test_prefill_requests_its_configured_deceleration_and_warn_none():
+    cfg = dataclasses.replace(CFG, prefill_decel_mps2=2.0)
+    cmd, _ = settle(BrakePolicy(cfg), 0.55)
+    assert cmd.mode is M.PREFILL and cmd.target_decel_mps2 == 2.0
+    cmd, _ = settle(BrakePolicy(cfg), 0.45)
+    assert cmd.mode is M.WARN and cmd.target_decel_mps2 == 0.0
+
+
+def test_emergency_duty_stays_while_full_is_still_demanded():
+    """After a brake-light emergency, FULL demanded by the confidence alone keeps the emergency
+    duty; once the stage has left FULL, a later FULL from confidence has the confidence duty."""
+    cfg = dataclasses.replace(CFG, emergency_duty_pct=95.0)
+    p = BrakePolicy(cfg)
+    assert p.update(ra(0.85, 0.0, reason=RiskReason.BRAKE_LIGHT_NEAR), 0.0).pwm_duty_pct == 95.0
+    assert p.update(ra(0.85, 0.1), 0.1).pwm_duty_pct == 95.0  # TTC, still FULL: emergency kept
+    t = 0.1 + CFG.min_hold_s
+    p.update(ra(0.3, t), t)
+    assert p.stage is M.NONE  # the hold is over: released
+    assert p.update(ra(0.85, t + 0.01), t + 0.01).pwm_duty_pct == pytest.approx(85.0)

@@ -344,3 +344,58 @@ def test_init_tolerates_exactly_max_errors_init(req):
     assert rx.state is E2EState.INIT  # 1 error: still allowed
     rx.receive(b"\x00" * 8, 0.002)
     assert rx.state is E2EState.INVALID
+
+
+# -- data_id_list / protect: malformed attributes and short payloads (mutation report) -----------
+IDS_256 = ",".join(f"0x{i:02X}" for i in range(0x10, 0x20))
+
+
+def _with_ids(tmp_path, value: str):
+    """Message 256 of a copy of dbc/vcas.dbc whose E2E_DataIDList is ``value`` (loaded with plain
+    cantools: dbc.load_database would refuse the broken contract before data_id_list is reached)."""
+    import cantools
+
+    from tests.conftest import dbc_variant
+    path = dbc_variant(tmp_path, f'BO_ 256 "{IDS_256}"', f'BO_ 256 "{value}"')
+    return cantools.database.load_file(str(path)).get_message_by_frame_id(256)
+
+
+@pytest.mark.parametrize("value", ["", "   "])
+def test_an_empty_data_id_list_means_not_protected(tmp_path, value):
+    assert data_id_list(_with_ids(tmp_path, value)) is None
+
+
+def test_a_message_without_dbc_specifics_is_not_protected():
+    import cantools
+    msg = cantools.database.can.Message(frame_id=0x123, name="PLAIN", length=8, signals=[])
+    assert msg.dbc is None  # e.g. a message built in code or read from another format
+    assert data_id_list(msg) is None
+
+
+@pytest.mark.parametrize("ids,ok", [
+    ([0x00] * 15 + [0xFF], True),  # both ends of a byte
+    ([0x10] * 15 + [0x100], False),  # 16 entries, one beyond a byte
+    ([0x10] * 15, False),  # 15 entries, all in range
+    ([0x10] * 17, False),
+])
+def test_data_id_list_needs_exactly_16_bytes(tmp_path, ids, ok):
+    msg = _with_ids(tmp_path, ",".join(f"0x{i:02X}" for i in ids))
+    if ok:
+        assert data_id_list(msg) == tuple(ids)
+    else:
+        with pytest.raises(ValueError, match=f"^{msg.name}: E2E_DataIDList must hold 16 bytes, "
+                                             f"has {len(ids)}$"):
+            data_id_list(msg)
+
+
+def test_data_id_list_that_is_not_hex_is_named(tmp_path):
+    msg = _with_ids(tmp_path, "0x10,zz," + IDS_256[10:])
+    with pytest.raises(ValueError, match=f"^{msg.name}: E2E_DataIDList is not comma-separated hex "
+                                         "bytes$"):
+        data_id_list(msg)
+
+
+@pytest.mark.parametrize("payload", [b"", b"\x00"])
+def test_protect_refuses_a_payload_shorter_than_two_bytes(req, payload):
+    with pytest.raises(ValueError, match="^E2E Profile 2 needs at least 2 bytes$"):
+        protect(req, payload, 0)

@@ -13,7 +13,7 @@ import pytest
 import firmware_sim
 from dbc import ContractError, DBC_PATH, load_database, out_of_range, validate_contract
 from dbc.e2e import check_crc, protect
-from firmware_sim import BrakeEcu, EcuLimits, EcuNode, HydraulicParams
+from firmware_sim import BrakeEcu, EcuLimits, EcuNode, Frame, HydraulicParams
 from test_ecu_core import Sim
 
 DB = load_database()
@@ -164,3 +164,28 @@ def test_node_logs_reason_changes_and_overruns(caplog):
         node.stop()  # not running: nothing to join
     finally:
         bus.shutdown()
+
+
+# -- tests added for surviving mutants (docs/mutation-report.md, firmware_sim/core.py) ----------
+def test_remote_vehicle_dynamics_frames_never_arm_the_ecu(db):
+    """A remote frame on the VEHICLE_DYNAMICS id carries no data, whatever its payload bytes
+    say: the ECU stays unarmed and refuses to brake."""
+    s = Sim(db)
+    s.send_dynamics = False
+    s.boot()
+    for _ in range(10):
+        good = s.dynamics()
+        s.step([Frame(good.can_id, good.data, is_remote=True), s.request("FULL", 6.0)])
+    assert s.ecu.reject_reason == "NOT_ARMED" and s.ecu.commanded_decel_mps2 == 0.0
+
+
+def test_driver_braking_overrides_prefill_whatever_target_decel_it_carries(db):
+    """PREFILL asks for no deceleration: a driver braking above the override minimum takes over
+    even when the PREFILL frame carries a TARGET_DECEL the driver's braking does not reach."""
+    sim = Sim(db)
+    sim.boot()
+    sim.cycle("PREFILL", 8.0, n=5)
+    assert sim.ecu.state == "ACTIVE"
+    sim.brake_pct = 20.0  # 2 m/s^2 of driver braking, less than the 8 m/s^2 in the frame
+    sim.cycle("PREFILL", 8.0, n=3)
+    assert sim.ecu.state == "OVERRIDE" and sim.ecu.reject_reason == "DRIVER_OVERRIDE"

@@ -235,3 +235,33 @@ def test_out_of_range_dynamics_are_counted_and_disarm():
         s.step([f, s.request("FULL", 6.0)])
     assert s.ecu.counters["DYNAMICS_RANGE"] == 3 and not s.ecu.armed
     assert out_of_range(dyn, f.data) == ["EGO_SPEED", "BRAKE_PEDAL"]
+
+
+# -- tests added for surviving mutants (docs/mutation-report.md, firmware_sim/core.py) ----------
+def test_foreign_report_keeps_first_seen_and_follows_the_intruders_latest_frame():
+    s = engaged("latch")
+    _with_rogue(s, 2)
+    first = s.ecu.foreign
+    assert first["dtc"] == "FOREIGN_SEQUENCE" and first["last_seen_s"] == pytest.approx(s.t, abs=1e-9)
+    assert first["first_seen_s"] == first["last_seen_s"]  # reported at once, in the same step
+    _with_rogue(s, 5, mode="FULL", decel=8.0, start=10)  # counters 10..14, while latched
+    rep = s.ecu.foreign
+    assert rep["first_seen_s"] == first["first_seen_s"]  # since when: the first detection
+    assert rep["last_seen_s"] == pytest.approx(s.t, abs=1e-9)  # step time in seconds, exactly
+    assert (rep["frames"], rep["counter"], rep["mode"], rep["dtc"]) == (7, 14, "FULL",
+                                                                        "FOREIGN_SEQUENCE")
+    assert set(rep) == {"dtc", "first_seen_s", "last_seen_s", "frames", "sequence", "counter",
+                        "mode", "action"}  # the documented fields (BrakeEcu.foreign), no others
+
+
+def test_foreign_report_adds_up_frames_when_a_second_intruder_follows_the_first():
+    s = engaged("keep")
+    _with_rogue(s, 4, start=8)
+    first = s.ecu.foreign
+    s.cycle("FULL", 6.0, n=20)  # the first intruder is gone and forgotten
+    assert not s.ecu.foreign_sender
+    _with_rogue(s, 4, start=3)  # another counter sequence
+    rep = s.ecu.foreign
+    assert rep["sequence"] != first["sequence"]
+    assert rep["first_seen_s"] == first["first_seen_s"]
+    assert rep["frames"] == first["frames"] + 4

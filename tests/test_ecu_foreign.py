@@ -265,3 +265,15 @@ def test_foreign_report_adds_up_frames_when_a_second_intruder_follows_the_first(
     assert rep["sequence"] != first["sequence"]
     assert rep["first_seen_s"] == first["first_seen_s"]
     assert rep["frames"] == first["frames"] + 4
+
+
+def test_while_latched_every_request_frame_is_counted_and_remote_ones_are_not_the_intruders():
+    s = engaged("latch")
+    _with_rogue(s, 2)
+    assert s.ecu.state == "FAULT"
+    latched, frames = s.ecu.counters["FAULT_LATCHED"], s.ecu.foreign["frames"]
+    for k in range(4):  # the intruder's next frames, but as remote frames: no data to count
+        rogue = rogue_frame(10 + k)
+        s.step([s.dynamics(), Frame(rogue.can_id, rogue.data, is_remote=True)])
+    assert s.ecu.foreign["frames"] == frames
+    assert s.ecu.counters["FAULT_LATCHED"] == latched + 4  # one per request frame, any kind

@@ -399,3 +399,53 @@ def test_data_id_list_that_is_not_hex_is_named(tmp_path):
 def test_protect_refuses_a_payload_shorter_than_two_bytes(req, payload):
     with pytest.raises(ValueError, match="^E2E Profile 2 needs at least 2 bytes$"):
         protect(req, payload, 0)
+
+
+# -- survivors of the fresh mutmut run on dbc/e2e.py (docs/mutation-report.md) -------------------
+@pytest.mark.parametrize("payload", [b"", b"\x00"])
+def test_check_crc_refuses_a_payload_shorter_than_two_bytes(req, payload):
+    assert check_crc(req, payload) is False
+
+
+def test_check_crc_accepts_a_valid_two_byte_payload(req):
+    assert check_crc(req, protect(req, b"\x00\x00", 5)) is True
+
+
+def test_config_window_size_limits_and_types():
+    assert E2EConfig(window_size=64).window_size == 64
+    for bad in (65, True, 8.0, "8"):
+        with pytest.raises(ValueError, match="^window_size must"):
+            E2EConfig(window_size=bad)
+    with pytest.raises(ValueError, match=r"^cycle_s must be > 0 \(or None: the DBC cycle time\)$"):
+        E2EConfig(cycle_s=0.0)
+
+
+def test_after_reset_there_is_no_reference_time_and_no_outage_to_report(req):
+    rx = E2EReceiver(req)
+    feed(rx, req, [0, 1, 2])
+    rx.reset()
+    assert rx.last_rx_s is None and rx.missed_cycles(5.0) == 0
+    assert rx.max_delta_counter(5.0) == rx.config.max_delta_counter
+    nodata = rx.counts["NODATA"]
+    assert rx.poll(5.0) is None and rx.counts["NODATA"] == nodata  # NODATA already; not again
+
+
+def test_valid_stays_valid_with_exactly_min_ok_valid_oks_in_the_window(req):
+    rx = E2EReceiver(req, E2EConfig(window_size=2, max_errors_valid=1, min_ok_valid=1,
+                                    min_ok_invalid=1))
+    feed(rx, req, [0, 1])
+    assert rx.state is E2EState.VALID
+    rx.receive(b"\x00" * 8, 0.02)  # window [OK, ERROR]: 1 OK = min_ok_valid
+    assert rx.state is E2EState.VALID
+
+
+def test_invalid_recovers_with_exactly_min_ok_invalid_oks_in_the_window(req):
+    rx = E2EReceiver(req, E2EConfig(window_size=2, max_errors_valid=0, min_ok_valid=1,
+                                    min_ok_invalid=2))
+    feed(rx, req, [0, 1])
+    rx.receive(b"\x00" * 8, 0.02)
+    assert rx.state is E2EState.INVALID
+    rx.receive(frame(req, 2), 0.03)
+    assert rx.state is E2EState.INVALID  # window [ERROR, OK]
+    rx.receive(frame(req, 3), 0.04)
+    assert rx.state is E2EState.VALID  # window [OK, OK]: 2 = min_ok_invalid

@@ -347,3 +347,32 @@ def test_a_dbc_without_the_ecu_messages_is_a_contract_error():
         'VERSION ""\nBU_: A\nBO_ 5 X: 8 A\n SG_ S : 0|8@1+ (1,0) [0|255] "" A\n', strict=True)
     with pytest.raises(ContractError, match="VCAS_BRAKE_REQUEST"):
         BrakeEcu(foreign)
+
+
+# -- tests added for surviving mutants (docs/mutation-report.md, firmware_sim/core.py) ----------
+def test_no_time_passed_changes_nothing():
+    """dt 0 (a repeated step at the same time, or a clock held after stepping back) leaves the
+    brake exactly where it is: no lag step (u + (x - u) is not x in floating point), and no
+    release, not even an immediate one; a negative dt moves nothing either."""
+    assert first_order_lag(0.1, 9.7, 0.0, TAU_S) == 0.1
+    assert rate_limit(5.0, 0.0, 0.0, 250.0, math.inf) == 5.0
+    assert rate_limit(0.0, 5.0, -0.01, 250.0, 50.0) == 0.0
+    assert rate_limit(5.0, 0.0, -0.01, 250.0, 50.0) == 5.0
+
+
+def test_a_late_step_continues_a_rise_that_began_before_it(db):
+    """The rise limiter counts real elapsed time from when the target rose: a step 20 ms late
+    during a brake that is still ramping to an unchanged target ramps over all 20 ms (the same
+    deceleration as two 10 ms steps), not just one task period."""
+    results = []
+    for late in (False, True):
+        s = Sim(db)
+        s.boot()
+        s.cycle("FULL", 8.0)  # the ramp starts: 2.5 m/s^2 after 10 ms at 250 m/s^3
+        if late:
+            s.cycle("FULL", 8.0, dt=0.020)  # the same target again, one step 20 ms late
+        else:
+            s.cycle("FULL", 8.0, n=2)
+        results.append(s.ecu.commanded_decel_mps2)
+    assert results[0] == pytest.approx(3 * RISE_MPS3 * CYCLE_S)  # 7.5, still below 8
+    assert results[1] == pytest.approx(results[0])

@@ -344,3 +344,108 @@ def test_init_tolerates_exactly_max_errors_init(req):
     assert rx.state is E2EState.INIT  # 1 error: still allowed
     rx.receive(b"\x00" * 8, 0.002)
     assert rx.state is E2EState.INVALID
+
+
+# -- data_id_list / protect: malformed attributes and short payloads (mutation report) -----------
+IDS_256 = ",".join(f"0x{i:02X}" for i in range(0x10, 0x20))
+
+
+def _with_ids(tmp_path, value: str):
+    """Message 256 of a copy of dbc/vcas.dbc whose E2E_DataIDList is ``value`` (loaded with plain
+    cantools: dbc.load_database would refuse the broken contract before data_id_list is reached)."""
+    import cantools
+
+    from tests.conftest import dbc_variant
+    path = dbc_variant(tmp_path, f'BO_ 256 "{IDS_256}"', f'BO_ 256 "{value}"')
+    return cantools.database.load_file(str(path)).get_message_by_frame_id(256)
+
+
+@pytest.mark.parametrize("value", ["", "   "])
+def test_an_empty_data_id_list_means_not_protected(tmp_path, value):
+    assert data_id_list(_with_ids(tmp_path, value)) is None
+
+
+def test_a_message_without_dbc_specifics_is_not_protected():
+    import cantools
+    msg = cantools.database.can.Message(frame_id=0x123, name="PLAIN", length=8, signals=[])
+    assert msg.dbc is None  # e.g. a message built in code or read from another format
+    assert data_id_list(msg) is None
+
+
+@pytest.mark.parametrize("ids,ok", [
+    ([0x00] * 15 + [0xFF], True),  # both ends of a byte
+    ([0x10] * 15 + [0x100], False),  # 16 entries, one beyond a byte
+    ([0x10] * 15, False),  # 15 entries, all in range
+    ([0x10] * 17, False),
+])
+def test_data_id_list_needs_exactly_16_bytes(tmp_path, ids, ok):
+    msg = _with_ids(tmp_path, ",".join(f"0x{i:02X}" for i in ids))
+    if ok:
+        assert data_id_list(msg) == tuple(ids)
+    else:
+        with pytest.raises(ValueError, match=f"^{msg.name}: E2E_DataIDList must hold 16 bytes, "
+                                             f"has {len(ids)}$"):
+            data_id_list(msg)
+
+
+def test_data_id_list_that_is_not_hex_is_named(tmp_path):
+    msg = _with_ids(tmp_path, "0x10,zz," + IDS_256[10:])
+    with pytest.raises(ValueError, match=f"^{msg.name}: E2E_DataIDList is not comma-separated hex "
+                                         "bytes$"):
+        data_id_list(msg)
+
+
+@pytest.mark.parametrize("payload", [b"", b"\x00"])
+def test_protect_refuses_a_payload_shorter_than_two_bytes(req, payload):
+    with pytest.raises(ValueError, match="^E2E Profile 2 needs at least 2 bytes$"):
+        protect(req, payload, 0)
+
+
+# -- survivors of the fresh mutmut run on dbc/e2e.py (docs/mutation-report.md) -------------------
+@pytest.mark.parametrize("payload", [b"", b"\x00"])
+def test_check_crc_refuses_a_payload_shorter_than_two_bytes(req, payload):
+    assert check_crc(req, payload) is False
+
+
+def test_check_crc_accepts_a_valid_two_byte_payload(req):
+    assert check_crc(req, protect(req, b"\x00\x00", 5)) is True
+
+
+def test_config_window_size_limits_and_types():
+    assert E2EConfig(window_size=64).window_size == 64
+    for bad in (65, True, 8.0, "8"):
+        with pytest.raises(ValueError, match="^window_size must"):
+            E2EConfig(window_size=bad)
+    with pytest.raises(ValueError, match=r"^cycle_s must be > 0 \(or None: the DBC cycle time\)$"):
+        E2EConfig(cycle_s=0.0)
+
+
+def test_after_reset_there_is_no_reference_time_and_no_outage_to_report(req):
+    rx = E2EReceiver(req)
+    feed(rx, req, [0, 1, 2])
+    rx.reset()
+    assert rx.last_rx_s is None and rx.missed_cycles(5.0) == 0
+    assert rx.max_delta_counter(5.0) == rx.config.max_delta_counter
+    nodata = rx.counts["NODATA"]
+    assert rx.poll(5.0) is None and rx.counts["NODATA"] == nodata  # NODATA already; not again
+
+
+def test_valid_stays_valid_with_exactly_min_ok_valid_oks_in_the_window(req):
+    rx = E2EReceiver(req, E2EConfig(window_size=2, max_errors_valid=1, min_ok_valid=1,
+                                    min_ok_invalid=1))
+    feed(rx, req, [0, 1])
+    assert rx.state is E2EState.VALID
+    rx.receive(b"\x00" * 8, 0.02)  # window [OK, ERROR]: 1 OK = min_ok_valid
+    assert rx.state is E2EState.VALID
+
+
+def test_invalid_recovers_with_exactly_min_ok_invalid_oks_in_the_window(req):
+    rx = E2EReceiver(req, E2EConfig(window_size=2, max_errors_valid=0, min_ok_valid=1,
+                                    min_ok_invalid=2))
+    feed(rx, req, [0, 1])
+    rx.receive(b"\x00" * 8, 0.02)
+    assert rx.state is E2EState.INVALID
+    rx.receive(frame(req, 2), 0.03)
+    assert rx.state is E2EState.INVALID  # window [ERROR, OK]
+    rx.receive(frame(req, 3), 0.04)
+    assert rx.state is E2EState.VALID  # window [OK, OK]: 2 = min_ok_invalid

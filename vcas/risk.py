@@ -526,6 +526,7 @@ class TtcScorer(RiskScorer):
         self._fcw_run = 0  # raw warning frames in a row
         self._a_mem: dict[int, tuple[float, float]] = {}  # track -> (a_eff, time) step 2b
         self._ttb_mem: dict[int, tuple[float, float]] = {}  # track -> (TTB, time) step 7b
+        self._near: dict[int, tuple[float, float]] = {}  # track -> (TTB, time) at entry, step 6b
         self._fcw_until: float | None = None  # the warning shows until this time
 
     @staticmethod
@@ -557,8 +558,8 @@ class TtcScorer(RiskScorer):
                               cfg.standstill_margin_m)
         return None if ttb == math.inf else ttb
 
-    def evaluate(self, info: TrackInfo, a_floor_mps2: float = 0.0, ttb_cap_s: float | None = None
-                 ) -> tuple[float, float | None, RiskReason, dict]:
+    def evaluate(self, info: TrackInfo, a_floor_mps2: float = 0.0, ttb_cap_s: float | None = None,
+                 near_ttb_s: float | None = None) -> tuple[float, float | None, RiskReason, dict]:
         """Steps 1-7 for one candidate: (confidence, TTC_eff reported, reason, details). The
         decisions use the conservative closing rate (``details["ttb_s"]``, the time to brake),
         the reported TTC is the best estimate (no sigma margin), both with the closing
@@ -591,7 +592,7 @@ class TtcScorer(RiskScorer):
             rho_best = info.rate_per_s
         elif info.ttc_s is not None:
             rho_best = 1.0 / max(info.ttc_s, 1e-3)
-        if ttb_cap_s is None and a_eff <= 0 and (rho_best is None or rho_best <= 0) and not (
+        if ttb_cap_s is None and near_ttb_s is None and a_eff <= 0 and (rho_best is None or rho_best <= 0) and not (
                 rho_best is None and r is not None and (info.closing_speed_mps or 0.0) > 0):
             # not closing and not closing faster: no collision predicted (the common case)
             return 0.0, None, RiskReason.NONE, {"a_eff_mps2": a_eff, "overlap_weight": w_ov,
@@ -602,14 +603,15 @@ class TtcScorer(RiskScorer):
         ttc, ttc_cv, vc = self._ttc(r, rho, info.closing_speed_mps, a_eff)
         ttc_best = self._ttc(r, rho_best, info.closing_speed_mps, a_rep)[0]
         ttb = self._ttb(r, vc, a_eff, ttc)
-        if ttb is not None and r is not None and vc is not None and vc > 0 \
-                and r <= cfg.near_range_m and ttb > cfg.partial_lead_s / 2:
-            ttb = cfg.partial_lead_s / 2  # step 6b: PARTIAL before perception goes blind
         if ttb_cap_s is not None and (ttb is None or ttb > ttb_cap_s):
             ttb = ttb_cap_s  # step 7b: held while a threat is shown
+        near_entry = (near_ttb_s is None and ttb is not None and r is not None and vc is not None
+                      and vc > 0 and r <= cfg.near_range_m)
+        if near_ttb_s is not None:
+            ttb = near_ttb_s  # step 6b: blind near zone, dead-reckoned from the entry
         # the warning (step 9) counts only a significant closing acceleration: a driver warned
         # by noise learns to ignore the warning
-        ttb_fcw = ttb if a_rep >= a_eff else self._ttb(
+        ttb_fcw = ttb if a_rep >= a_eff or near_ttb_s is not None else self._ttb(
             r, vc, a_rep, self._ttc(r, rho, info.closing_speed_mps, a_rep)[0])
         c = w_ov * brake_confidence_of_ttb(ttb, cfg)
         a_req = None
@@ -622,6 +624,7 @@ class TtcScorer(RiskScorer):
         reason = RiskReason.NONE if c <= 0 else (
             RiskReason.CLOSING_ACCEL if accel_matters else RiskReason.TTC)
         details = {"a_eff_mps2": a_eff, "a_req_mps2": a_req, "ttb_s": ttb, "ttb_fcw_s": ttb_fcw,
+                   "near_entry": near_entry, "near": near_ttb_s is not None,
                    "overlap_weight": w_ov, "brake_light_prior": a_from_light,
                    "ttc_conservative_s": ttc}
         return float(min(1.0, max(0.0, c))), ttc_best, reason, details
@@ -647,8 +650,12 @@ class TtcScorer(RiskScorer):
                 if self._last_c >= cfg.brake_confidence else 0.0
             held = self._ttb_mem.get(info.track_id) if self._last_c >= cfg.ttb_hold_confidence else None
             cap = None if held is None else held[0] + (cfg.ttb_rise_per_s - 1.0) * max(0.0, t - held[1])
-            c, ttc, reason, det = self.evaluate(info, floor, cap)
+            near = self._near.get(info.track_id)
+            near_ttb = None if near is None else near[0] - max(0.0, t - near[1])
+            c, ttc, reason, det = self.evaluate(info, floor, cap, near_ttb)
             mem[info.track_id] = (det["a_eff_mps2"], t)
+            if det.get("near_entry"):
+                self._near[info.track_id] = (det["ttb_s"], t)
             if det.get("ttb_s") is not None:
                 self._ttb_mem[info.track_id] = (det["ttb_s"], t)
             else:
@@ -666,6 +673,7 @@ class TtcScorer(RiskScorer):
         for tid in [i for i in mem if mem[i][1] < t]:  # tracks no longer candidates
             del mem[tid]
             self._ttb_mem.pop(tid, None)
+            self._near.pop(tid, None)
         # 8. temporal: rise debounce + release rate limit
         self._raw.append(c_raw)
         c_deb = min(self._raw) if len(self._raw) == self._raw.maxlen else 0.0

@@ -84,6 +84,7 @@ log = logging.getLogger(__name__)
 REQUEST = "VCAS_BRAKE_REQUEST"
 STATUS = "BRAKE_ECU_STATUS"
 HEARTBEAT = "VCAS_HEARTBEAT"
+DYNAMICS = "VEHICLE_DYNAMICS"  # the ego's speed for perception (read only, optional)
 
 #: ECU_STATE names of the DBC plus "UNKNOWN" (no usable status frame yet).
 ECU_STATES = ("INIT", "STANDBY", "ACTIVE", "TIMEOUT", "OVERRIDE", "FAULT", "UNKNOWN")
@@ -517,6 +518,20 @@ class BrakeRequester(can.Listener):
         self._foreign: dict | None = None  # request-id frames this node did not send
         self._rx_lock = threading.Lock()
         self._receiver = E2EReceiver(st, config.e2e_config())
+        # VEHICLE_DYNAMICS (optional: a DBC without it, or without its E2E ids, gives no ego
+        # speed): E2E-checked like the status, with the same timeout; its EGO_SPEED goes to
+        # perception (ego_speed_mps), nothing here acts on it. Not with [can] secoc: the gateway
+        # verifies only BRAKE_ECU_STATUS, and an unauthenticated speed must not shape a brake
+        # decision there (perception then decides without it, as before)
+        self._dyn_msg = self._dyn_id = self._dyn_receiver = None
+        try:
+            dyn = db.get_message_by_name(DYNAMICS)
+            if data_id_list(dyn) is not None and not config.secoc:
+                self._dyn_msg, self._dyn_id = dyn, (dyn.frame_id, dyn.is_extended_frame)
+                self._dyn_receiver = E2EReceiver(dyn, config.e2e_config())
+        except (KeyError, ValueError):
+            pass
+        self._ego: tuple[float, float] | None = None  # (speed m/s, arrival) of the last usable frame
         self._fb = EcuFeedback()
         self._last_usable_s: float | None = None
         self._started_s: float | None = None
@@ -527,7 +542,7 @@ class BrakeRequester(can.Listener):
         self._stopped = False
         self._last_send_error_s: float | None = None  # requester clock, see send_failing
         self._counts = {"immediate": 0, "final": 0, "send_errors": 0, "status_rx": 0,
-                        "status_usable": 0, "other_rx": 0, "rx_errors": 0}
+                        "status_usable": 0, "other_rx": 0, "rx_errors": 0, "dynamics_rx": 0}
         self._error_logged = False
 
     # -- lifecycle -------------------------------------------------------------------------
@@ -793,6 +808,10 @@ class BrakeRequester(can.Listener):
         self._receive_verified(msg, now)
 
     def _receive_verified(self, msg: can.Message, now: float) -> None:
+        if not msg.is_error_frame and self._dyn_id is not None \
+                and (msg.arbitration_id, msg.is_extended_id) == self._dyn_id:
+            self._on_dynamics(bytes(msg.data) if not msg.is_remote_frame else b"", now)
+            return
         if msg.is_error_frame or (msg.arbitration_id, msg.is_extended_id) != self._status_id:
             self._counts["other_rx"] += 1
             return
@@ -826,6 +845,32 @@ class BrakeRequester(can.Listener):
                 dtc=str(d.get("DTC", "NONE")),
                 foreign_sender=d.get("FOREIGN_SENDER") in ("SEEN", 1),
             )
+
+    def _on_dynamics(self, data: bytes, now: float) -> None:
+        """VEHICLE_DYNAMICS: the ego speed of a frame the E2E receiver finds usable, else none."""
+        with self._rx_lock:
+            self._counts["dynamics_rx"] += 1
+            self._dyn_receiver.receive(data, now)
+            if not self._dyn_receiver.usable:
+                self._ego = None
+                return
+            try:
+                v_kmh = float(self._dyn_msg.decode(data, decode_choices=False)["EGO_SPEED"])
+            except Exception:  # noqa: BLE001 - a CRC-valid frame cantools cannot decode
+                self._ego = None
+                return
+            self._ego = (v_kmh / 3.6, now) if math.isfinite(v_kmh) and v_kmh >= 0 else None
+
+    def ego_speed_mps(self, now_s: float | None = None) -> float | None:
+        """The ego's speed (m/s) from the last usable VEHICLE_DYNAMICS, None when there is none
+        or it is older than ``ecu_timeout_s`` (requester clock; perception then works without
+        it). Read only: nothing in the gateway acts on it."""
+        now = self._now(now_s)
+        with self._rx_lock:
+            ego = self._ego
+            if ego is None or not 0.0 <= now - ego[1] <= self.config.ecu_timeout_s:
+                return None
+            return ego[0]
 
     def _on_foreign_request(self, msg: can.Message, now: float) -> None:
         """A VCAS_BRAKE_REQUEST frame on the bus: a bus does not hand a node its own frames, so

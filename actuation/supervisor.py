@@ -444,6 +444,14 @@ class Supervisor:
     def _cameras_lost(self) -> bool:
         return any(f and not ok for ok, f in zip(self._cameras_ok, self._cameras_fitted))
 
+    def ego_speed_mps(self, now_s: float | None = None) -> float | None:
+        """The ego's speed (m/s) the vehicle reports on the bus (VEHICLE_DYNAMICS, via the
+        requester), None without a requester or a fresh usable frame. For perception's risk
+        stage; nothing here acts on it."""
+        req = self.requester
+        fn = getattr(req, "ego_speed_mps", None)
+        return None if fn is None else fn(self._now(now_s))
+
     def update(self, assessment: RiskAssessment | None, now_s: float | None = None) -> BrakeCommand:
         """One perception frame: evaluate the policy now and drive both outputs."""
         with self._lock:

@@ -305,9 +305,10 @@ class _Bench:
         bus_faults = opts.faults.bus_faults
         self.delayed = any(f.name == "delay" for f in bus_faults)
         # on socketcan each node receives only what it reads (kernel filters, fewer system
-        # calls): the gateway and the vehicle the ECU status, the ECU requests and dynamics
-        self.gw_bus = bus.adopt(TapBus(bus.open(["BRAKE_ECU_STATUS"]), "gateway", clock=clock,
-                                       db=db, faults=bus_faults, seed=self.bench.sensor.seed + 17))
+        # calls): the gateway the ECU status and dynamics (the ego speed for perception), the
+        # vehicle the ECU status, the ECU requests and dynamics
+        self.gw_bus = bus.adopt(TapBus(bus.open(["BRAKE_ECU_STATUS", "VEHICLE_DYNAMICS"]), "gateway",
+                                       clock=clock, db=db, faults=bus_faults, seed=self.bench.sensor.seed + 17))
         self.veh_bus = bus.adopt(TapBus(bus.open(["BRAKE_ECU_STATUS"]), "vehicle", clock=clock))
         self.taps = {"gateway": self.gw_bus, "vehicle": self.veh_bus}
         ss = opts.faults.by_name("second-sender")
@@ -351,6 +352,8 @@ class _Bench:
             if (cam0.width_px, cam0.height_px) != (s.tile_width_px, s.tile_height_px) \
             else app.calibration
         self.backend = PerceptionBackend.from_config(app, s.fps_hz, scorer=self.opts.scorer)
+        # the ego speed as a car gives it: VEHICLE_DYNAMICS on the bus, read by the gateway
+        self.backend.ego_speed_source = self.supervisor.ego_speed_mps
         self.world = World(self.opts.scenario)
         self.end = _End(self.opts.scenario, self.bench, self.world)
         self.vehicle = VehicleNode(self.veh_bus, self.db, hold_s=self.bench.vehicle_hold_s)

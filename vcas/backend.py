@@ -37,6 +37,7 @@ from __future__ import annotations
 import logging
 import math
 import time
+from collections.abc import Callable
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -111,6 +112,10 @@ class PerceptionBackend:
         self.classes = classes if classes is not None else DetectorConfig()
         self._roles: dict[str, str] = {}  # class name -> role, as the detector stated it
         self._fallback_roles: dict[str, str] = {}  # class name -> role from self.classes
+        #: where the ego's speed comes from: a callable -> m/s or None (unknown, stale), e.g. the
+        #: gateway's ``Supervisor.ego_speed_mps`` (VEHICLE_DYNAMICS on the bus); asked once a
+        #: frame, for the risk stage (vcas.risk, step 6c). None: risk decides without it
+        self.ego_speed_source: Callable[[], float | None] | None = None
         #: milliseconds per stage of the last frame (track, motion, brakelight, risk), for benches
         self.last_timings_ms: dict[str, float] = {}
         #: run totals for a summary: frames, detections in, dropped in step 2 and of those the
@@ -255,6 +260,16 @@ class PerceptionBackend:
         return PerceptionResult(Tracks((), ts, k), {},
                                 RiskAssessment.invalid(ts, k, self.scorer.name, why))
 
+    def _ego_speed(self) -> float | None:
+        """The source's ego speed; a source that fails counts as unknown (risk without it)."""
+        src = self.ego_speed_source
+        if src is None:
+            return None
+        try:
+            return src()
+        except Exception:  # noqa: BLE001 - never lose a frame to the speed source
+            return None
+
     # -- one frame -------------------------------------------------------------------------
     def update(self, dets: Detections, timestamp_s: float, frame: StitchedFrame | None = None
                ) -> PerceptionResult:
@@ -370,7 +385,7 @@ class PerceptionBackend:
                     brake_light_score=bl.score if bl else 0.0, corridor_overlap=ovl[j],
                     time_since_update=tsu_l[j], role=roles[idx[j]],
                     **{name: col[j] for name, col in cols.items()})
-        risk = self.scorer.assess(info, t, k)
+        risk = self.scorer.assess(info, t, k, ego_speed_mps=self._ego_speed())
         t4 = time.perf_counter()
         self.last_timings_ms = {"track": (t1 - t0) * 1e3, "motion": (t2 - t1) * 1e3,
                                 "brakelight": (t3 - t2) * 1e3, "risk": (t4 - t3) * 1e3}

@@ -134,6 +134,7 @@ __all__ = [
     "brake_confidence_of_ttb",
     "make_scorer",
     "required_decel_now_mps2",
+    "time_to_brake_lead_stops_s",
     "time_to_brake_s",
 ]
 
@@ -429,6 +430,31 @@ def time_to_brake_s(range_m: float, closing_speed_mps: float, closing_accel_mps2
     return (-v + math.sqrt(disc)) / a - T
 
 
+def time_to_brake_lead_stops_s(range_m: float, closing_speed_mps: float, lead_decel_mps2: float,
+                               ego_speed_mps: float, available_decel_mps2: float, delay_s: float,
+                               margin_m: float) -> float | None:
+    """Step 6c of the ttc scorer: TTB (s) when the lead comes to a stop before the relative motion
+    would (the stopping-distance form, from the ego's own speed); None when the relative motion
+    stops first (while the lead still moves: :func:`time_to_brake_s` is exact then), the target
+    is not closing, or the lead does not brake. Never below what :func:`time_to_brake_s` gives
+    for the same lead deceleration."""
+    r, vc, b = float(range_m), float(closing_speed_mps), max(0.0, float(lead_decel_mps2))
+    A, T = float(available_decel_mps2), float(delay_s)
+    if not vc > 0.0 or not b < A:
+        return None
+    ve = max(float(ego_speed_mps), vc)  # the lead does not reverse: a low speed is no excuse
+    vl = ve - vc
+    if vl > 0.0 and b <= 0.0:
+        return None  # a lead that does not brake never stops
+    d_lead = vl * vl / (2.0 * b) if vl > 0.0 else 0.0
+    s = (r - margin_m + d_lead - ve * ve / (2.0 * A)) / ve
+    if s <= 0.0:
+        return s - T  # too late even for a brake acting now (both forms say so)
+    t_lead = vl / b if vl > 0.0 else 0.0
+    t_rel = (A * s + vc) / (A - b)  # relative standstill of that braking, were the lead still moving
+    return s - T if t_rel >= t_lead else None
+
+
 def brake_confidence_of_ttb(ttb_s: float | None, config: RiskConfig = RiskConfig()) -> float:
     """Step 7 of the ttc scorer: piecewise linear, non-increasing in TTB; None/NaN -> 0."""
     cfg = config
@@ -460,6 +486,7 @@ class RiskScorer:
 
     def __init__(self, config: RiskConfig = RiskConfig()) -> None:
         self.config = config
+        self._ego_v: float | None = None  # the ego's speed (m/s) of the frame being assessed
 
     def reset(self) -> None:
         pass
@@ -472,9 +499,16 @@ class RiskScorer:
         return [i for i in infos if i.role in roles and i.in_corridor
                 and i.time_since_update <= cfg.max_coast_frames]
 
-    def assess(self, infos, timestamp_s: float, frame_index: int = 0) -> RiskAssessment:
+    def assess(self, infos, timestamp_s: float, frame_index: int = 0,
+               ego_speed_mps: float | None = None) -> RiskAssessment:
+        """``ego_speed_mps``: the ego's speed as the vehicle reports it (None: unknown; a value
+        that is not a finite number >= 0 counts as unknown). Only the ``ttc`` scorer uses it
+        (step 6c); without it every decision is the relative one."""
         if not math.isfinite(timestamp_s):
             return RiskAssessment.invalid(0.0, frame_index, self.name, "timestamp is not finite")
+        v = ego_speed_mps
+        self._ego_v = float(v) if isinstance(v, (int, float)) and not isinstance(v, bool) \
+            and math.isfinite(v) and v >= 0 else None
         return self._assess(self.candidates(_infos(infos)), timestamp_s, frame_index)
 
     def _assess(self, cands: list[TrackInfo], t: float, k: int) -> RiskAssessment:  # pragma: no cover
@@ -548,7 +582,7 @@ class TtcScorer(RiskScorer):
         return t, t, None
 
     def _ttb(self, r, vc, a, ttc):
-        """Step 6 (TTB) for one candidate; None when no collision is predicted."""
+        """Steps 6 and 6c (TTB) for one candidate; None when no collision is predicted."""
         cfg = self.config
         if ttc is None or ttc > cfg.ttc_warn_s:
             return None
@@ -556,6 +590,11 @@ class TtcScorer(RiskScorer):
             return ttc - cfg.brake_delay_s - cfg.no_range_brake_margin_s
         ttb = time_to_brake_s(r, vc, a, cfg.available_decel_mps2, cfg.brake_delay_s,
                               cfg.standstill_margin_m)
+        if self._ego_v is not None:
+            ttb_stop = time_to_brake_lead_stops_s(r, vc, a, self._ego_v, cfg.available_decel_mps2,
+                                                  cfg.brake_delay_s, cfg.standstill_margin_m)
+            if ttb_stop is not None and ttb_stop > ttb:
+                ttb = ttb_stop
         return None if ttb == math.inf else ttb
 
     def evaluate(self, info: TrackInfo, a_floor_mps2: float = 0.0, ttb_cap_s: float | None = None,

@@ -180,6 +180,12 @@ class RiskConfig:
     # lane, cut by the tile edge, can cover the near corridor in the image)
     fcw_target_half_width_m: float = 0.45
     fcw_debounce_frames: int = 2  # raw warning frames in a row before it shows
+    # the warning counts a closing acceleration from this many std (a 1-std estimate is noise
+    # one frame in six; a driver warned by noise learns to ignore the warning)
+    fcw_accel_min_sigma: float = 2.0
+    # ... and only from a track scored this many frames in a row (a young track's closing rate
+    # is its first noisy guess; 10 frames = 0.33 s at 30 fps)
+    fcw_min_track_frames: int = 10
     fcw_hold_s: float = 1.0  # the warning stays this long after its last cause
     closing_accel_min_sigma: float = 0.3  # a_c counts from this many std ...
     closing_accel_full_sigma: float = 1.0  # ... fully from this many (linear between)
@@ -220,6 +226,8 @@ class RiskConfig:
                              f"{self.partial_lead_s}, {self.fcw_lead_s}")
         if not 0 <= self.closing_accel_min_sigma < self.closing_accel_full_sigma:
             raise ValueError("need 0 <= closing_accel_min_sigma < closing_accel_full_sigma")
+        if self.fcw_accel_min_sigma < 0:
+            raise ValueError("fcw_accel_min_sigma must be >= 0")
         if not 0 <= self.fcw_min_overlap_weight <= 1:
             raise ValueError("fcw_min_overlap_weight must lie in [0, 1]")
         for k in ("available_decel_mps2", "paper_accel_full_kmh", "release_rate_per_s",
@@ -233,7 +241,8 @@ class RiskConfig:
                   "fcw_target_half_width_m"):
             if getattr(self, k) < 0:
                 raise ValueError(f"{k} must be >= 0")
-        for k, lo in (("max_coast_frames", 0), ("debounce_frames", 1), ("fcw_debounce_frames", 1)):
+        for k, lo in (("max_coast_frames", 0), ("debounce_frames", 1), ("fcw_debounce_frames", 1),
+                      ("fcw_min_track_frames", 1)):
             if isinstance(getattr(self, k), bool) or not isinstance(getattr(self, k), int) \
                     or getattr(self, k) < lo:
                 raise ValueError(f"{k} must be an integer >= {lo}")
@@ -561,6 +570,7 @@ class TtcScorer(RiskScorer):
         self._a_mem: dict[int, tuple[float, float]] = {}  # track -> (a_eff, time) step 2b
         self._ttb_mem: dict[int, tuple[float, float]] = {}  # track -> (TTB, time) step 7b
         self._near: dict[int, tuple[float, float]] = {}  # track -> (TTB, time) at entry, step 6b
+        self._age: dict[int, int] = {}  # track -> frames in a row as a candidate (step 9)
         self._fcw_until: float | None = None  # the warning shows until this time
 
     @staticmethod
@@ -607,7 +617,8 @@ class TtcScorer(RiskScorer):
         w_ov = min(1.0, info.corridor_overlap / cfg.corridor_full_overlap) ** 2
         a_meas = info.closing_accel_mps2
         a_std = info.closing_accel_std_mps2
-        a_eff = a_rep = 0.0  # decisions / reported TTC (only a significant a_c: z >= z1)
+        # decisions / reported TTC (only a significant a_c: z >= z1) / warning (z >= z_fcw)
+        a_eff = a_rep = a_fcw = 0.0
         if a_meas is not None and a_std is not None and a_meas > 0:
             # closing faster only: a negative a_c is mostly our own braking, and counting it
             # would call the threat gone while the brake that makes it so is still needed.
@@ -617,10 +628,12 @@ class TtcScorer(RiskScorer):
             lo, hi = cfg.closing_accel_min_sigma, cfg.closing_accel_full_sigma
             a_eff = a_meas * min(1.0, max(0.0, (z - lo) / (hi - lo)))
             a_rep = a_meas if z >= hi else 0.0
+            a_fcw = a_meas if z >= cfg.fcw_accel_min_sigma else 0.0
         a_from_light = info.brake_light == "on" and cfg.brake_light_decel_mps2 > a_eff
         if a_from_light:
             a_eff = cfg.brake_light_decel_mps2
         a_rep = max(a_rep, cfg.brake_light_decel_mps2 if info.brake_light == "on" else 0.0)
+        a_fcw = max(a_fcw, cfg.brake_light_decel_mps2 if info.brake_light == "on" else 0.0)
         a_eff = max(a_eff, a_floor_mps2)  # the lead's braking seen before ours masked it
         r = info.range_m
         # the closing rate rho = 1/TTC; for the decisions lowered by its uncertainty: a young or
@@ -650,8 +663,8 @@ class TtcScorer(RiskScorer):
             ttb = near_ttb_s  # step 6b: blind near zone, dead-reckoned from the entry
         # the warning (step 9) counts only a significant closing acceleration: a driver warned
         # by noise learns to ignore the warning
-        ttb_fcw = ttb if a_rep >= a_eff or near_ttb_s is not None else self._ttb(
-            r, vc, a_rep, self._ttc(r, rho, info.closing_speed_mps, a_rep)[0])
+        ttb_fcw = ttb if a_fcw >= a_eff or near_ttb_s is not None else self._ttb(
+            r, vc, a_fcw, self._ttc(r, rho, info.closing_speed_mps, a_fcw)[0])
         c = w_ov * brake_confidence_of_ttb(ttb, cfg)
         a_req = None
         if r is not None and vc is not None:
@@ -699,8 +712,9 @@ class TtcScorer(RiskScorer):
                 self._ttb_mem[info.track_id] = (det["ttb_s"], t)
             else:
                 self._ttb_mem.pop(info.track_id, None)
+            age = self._age[info.track_id] = self._age.get(info.track_id, 0) + 1
             ttb = det.get("ttb_fcw_s")
-            if ttb is not None and ttb <= cfg.fcw_lead_s \
+            if ttb is not None and ttb <= cfg.fcw_lead_s and age >= cfg.fcw_min_track_frames \
                     and det["overlap_weight"] >= cfg.fcw_min_overlap_weight \
                     and (info.lateral_m is None or abs(info.lateral_m) <= fcw_lateral_m):
                 fcw_raw = True
@@ -713,6 +727,7 @@ class TtcScorer(RiskScorer):
             del mem[tid]
             self._ttb_mem.pop(tid, None)
             self._near.pop(tid, None)
+            self._age.pop(tid, None)
         # 8. temporal: rise debounce + release rate limit
         self._raw.append(c_raw)
         c_deb = min(self._raw) if len(self._raw) == self._raw.maxlen else 0.0

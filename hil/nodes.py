@@ -44,7 +44,8 @@ RATES: tuple[Rate, ...] = (
          "delivered frames", "PerceptionBackend.update -> Supervisor.update (risk): PWM duty, "
          "immediate VCAS_BRAKE_REQUEST"),
     Rate("gateway", 3, "bench.supervisor_tick_s", "",
-         "BRAKE_ECU_STATUS (in Supervisor.tick)", "VCAS_BRAKE_REQUEST, VCAS_HEARTBEAT (10 ms)"),
+         "BRAKE_ECU_STATUS, VEHICLE_DYNAMICS (ego speed for perception) (in Supervisor.tick)",
+         "VCAS_BRAKE_REQUEST, VCAS_HEARTBEAT (10 ms)"),
     Rate("second-sender", 4, "event: 10 ms from the fault's time + 5 ms", "",
          "--fault second-sender", "VCAS_BRAKE_REQUEST (NONE, its own counter)"),
     Rate("delay-line", 5, "event: when a held gateway frame is due", "",

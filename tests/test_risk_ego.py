@@ -359,3 +359,24 @@ def test_supervisor_and_backend_pass_the_ego_speed_on(db, requester):
     res = be.update(Detections.empty(0.2, 2), 0.2)
     assert res.risk.valid
     assert seen[0] is None and seen[1] == pytest.approx(10.0, abs=0.01) and seen[2] is None
+
+
+def test_vcas_run_gives_its_backends_the_gateways_ego_speed():
+    from vcas.cli.run import _with_ego_speed
+
+    class Sup:
+        def ego_speed_mps(self):
+            return 7.0
+
+    class Be:
+        ego_speed_source = None
+
+        def update(self, *a):
+            pass
+
+    sup, obj = Sup(), Be()
+    assert _with_ego_speed(obj, sup) is obj and obj.ego_speed_source() == 7.0
+    made = _with_ego_speed(lambda camera: Be(), sup)("cam")
+    assert made.ego_speed_source() == 7.0
+    assert _with_ego_speed(None, sup) is None
+    assert _with_ego_speed(lambda camera: None, sup)("cam") is None

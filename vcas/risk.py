@@ -76,9 +76,30 @@ Scorer ``ttc`` (default): last-moment braking and a forward collision warning
        itself first); TTB = -T when K <= 0 while closing, or A <= a (too late already). TTB falls 1:1 with time while the motion stays as it is, and
        a_req >= A exactly when TTB <= 0. Without a range: TTB = TTC_eff - T -
        no_range_brake_margin_s.
-    6b. Near floor: a closing candidate (v_c > 0, TTC_eff <= ttc_warn_s) at r <= near_range_m
-       gets TTB <= partial_lead_s / 2 (PARTIAL, c halfway to FULL): closer, the box bottom leaves the image and range
-       and closing speed jump; at low closing speeds the last moment lies in that blind zone.
+    6b. Blind near zone, dead-reckoned: closer than near_range_m the box bottom leaves the image
+       and range and closing speed jump (a car 3 m ahead seems to open at 4 m), and at low closing
+       speeds the last moment lies in that zone (CCRs 10 km/h: 0.75 m). The frame a candidate
+       first has r <= near_range_m while closing (v_c > 0, TTC_eff <= ttc_warn_s) stores its TTB
+       (after 6c and 7b) and time t_e; from then on, until the track is no longer a candidate,
+       its TTB is TTB(t_e) - (t - t_e), whatever perception measures (the motion at the entry
+       held: TTB falls 1:1 with time, step 6).
+    6c. With the ego's speed v_e (``assess(..., ego_speed_mps=...)``: VEHICLE_DYNAMICS as the
+       gateway reads it; unknown, stale or not a finite number >= 0: skipped) the lead's own
+       speed is known, so a lead that stops before the relative motion would is not assumed to
+       brake for ever. With b = a (the closing acceleration: the lead's deceleration while the
+       ego holds its speed), v_e' = max(v_e, v_c) (the lead does not reverse: a low ego speed is
+       no excuse) and v_l = v_e' - v_c the lead's speed::
+
+           d_l = v_l^2 / (2 b)     (0 for v_l = 0)   the lead's stopping distance
+           s_stop = (r - m + d_l - v_e'^2 / (2 A)) / v_e'   the ego stops m behind it
+           t_l = v_l / b,  t_x = (A s_stop + v_c) / (A - b)
+
+       t_x is when braking from s_stop would end the relative motion were the lead still
+       moving. If t_x >= t_l the lead stops first, the final gap is the smallest one and
+       TTB = s_stop - T (>= the relative TTB of step 6, equal at t_x = t_l); else the relative
+       motion stops first, while the lead moves, and step 6 is exact. Skipped (step 6 alone)
+       when not closing, b >= A, or the lead moves and does not brake (b <= 0). Both forms fall
+       with range, rise with neither closing speed nor b (property-tested against brute force).
     7. Brake confidence, piecewise linear and non-increasing in TTB::
 
            TTB >= fcw_lead_s: 0;  partial_lead_s: brake_confidence (0.6);  0: full_confidence
@@ -98,11 +119,14 @@ Scorer ``ttc`` (default): last-moment braking and a forward collision warning
        noisy frame cannot brake), release rate limit c(t) >= c(t-1) - release_rate_per_s * dt.
     9. Forward collision warning (``RiskAssessment.warning``, its own output): raw when a
        candidate with w_ov >= fcw_min_overlap_weight has TTB <= fcw_lead_s, its TTB computed with
-       a_c only where significant (z >= z1, as the reported TTC; no memory), and its lateral
+       a_c only where significant (see below; no memory), and its lateral
        position |y| <= ego_width_m / 2 + corridor_margin_m + fcw_target_half_width_m (a car
        passed in the next lane covers the near corridor in the image) (the time a driver
        needs, 1.2 s, plus partial_lead_s and a margin before the first brake request) and
-       TTC_eff <= ttc_warn_s; on after fcw_debounce_frames raw frames in a row, or at once while
+       TTC_eff <= ttc_warn_s. Its evidence is stricter than the brake's (a driver warned by noise
+       learns to ignore the warning): a_c counts only from z >= fcw_accel_min_sigma (2), and
+       only a track that was a candidate fcw_min_track_frames (10) frames in a row can warn (a
+       young track's rate is its first noisy guess). On after fcw_debounce_frames raw frames in a row, or at once while
        the confidence is >= brake_confidence (a brake request always warns); off once neither
        has held for fcw_hold_s.
     No candidate / not closing -> confidence 0, no warning, valid True. Every step is monotone: a
@@ -168,8 +192,8 @@ class RiskConfig:
     standstill_margin_m: float = 0.5  # gap to keep when stopped
     partial_lead_s: float = 0.2  # PARTIAL this long before the last moment (staging)
     # step 6b: closer than this the box bottom leaves the image (default rig) and range and
-    # closing speed become unreliable: a closing in-path object gets at least PARTIAL here
-    near_range_m: float = 3.5
+    # closing speed become unreliable: a closing in-path object's TTB is dead-reckoned here
+    near_range_m: float = 3.5  # step 6b: the TTB is dead-reckoned from here on
     ttb_hold_confidence: float = 0.4  # step 7b: from this shown confidence on, TTB is held ...
     ttb_rise_per_s: float = 1.0  # ... and may rise at most this fast (1: held at its minimum)
     full_overshoot_s: float = 0.25  # confidence 1 this long after the last moment
@@ -457,6 +481,8 @@ def time_to_brake_lead_stops_s(range_m: float, closing_speed_mps: float, lead_de
         return None  # a lead that does not brake never stops
     d_lead = vl * vl / (2.0 * b) if vl > 0.0 else 0.0
     s = (r - margin_m + d_lead - ve * ve / (2.0 * A)) / ve
+    if not math.isfinite(s):
+        return None  # a deceleration too small to stop the lead in any distance we know of
     if s <= 0.0:
         return s - T  # too late even for a brake acting now (both forms say so)
     t_lead = vl / b if vl > 0.0 else 0.0

@@ -453,6 +453,7 @@ def handler(args: argparse.Namespace, *, backend: Any = None,
         backend = backend_factory(args, app)
     with _logging_to_stderr(getattr(args, "verbose", False)), actuation(args, app) as sup:
         if sup is not None:
+            backend = _with_ego_speed(backend, sup)
             user_cb = on_result
 
             def on_result(res, _cb=user_cb):  # noqa: F811 - chains the caller's callback
@@ -465,6 +466,19 @@ def handler(args: argparse.Namespace, *, backend: Any = None,
                 if _cb is not None:
                     _cb(res)
         return _run(args, app, backend, on_result, sup)
+
+
+def _with_ego_speed(backend, sup):
+    """The ego speed the gateway reads (VEHICLE_DYNAMICS) for the risk stage of ``backend`` (an
+    object or a factory camera -> backend; one without ``ego_speed_source`` is left as it is)."""
+    def attach(b):
+        if b is not None and hasattr(b, "ego_speed_source"):
+            b.ego_speed_source = sup.ego_speed_mps
+        return b
+
+    if backend is None or hasattr(backend, "update"):
+        return attach(backend)
+    return lambda camera: attach(backend(camera))
 
 
 def _run(args, app, backend, on_result, sup) -> int:

@@ -193,7 +193,7 @@ class RiskConfig:
     partial_lead_s: float = 0.2  # PARTIAL this long before the last moment (staging)
     # step 6b: closer than this the box bottom leaves the image (default rig) and range and
     # closing speed become unreliable: a closing in-path object's TTB is dead-reckoned here
-    near_range_m: float = 3.5  # step 6b: the TTB is dead-reckoned from here on
+    near_range_m: float = 4.5  # step 6b: the TTB is dead-reckoned from here on
     ttb_hold_confidence: float = 0.4  # step 7b: from this shown confidence on, TTB is held ...
     ttb_rise_per_s: float = 1.0  # ... and may rise at most this fast (1: held at its minimum)
     full_overshoot_s: float = 0.25  # confidence 1 this long after the last moment
@@ -471,11 +471,12 @@ def time_to_brake_lead_stops_s(range_m: float, closing_speed_mps: float, lead_de
     stops first (while the lead still moves: :func:`time_to_brake_s` is exact then), the target
     is not closing, or the lead does not brake. Never below what :func:`time_to_brake_s` gives
     for the same lead deceleration."""
-    r, vc, b = float(range_m), float(closing_speed_mps), max(0.0, float(lead_decel_mps2))
-    A, T = float(available_decel_mps2), float(delay_s)
+    r, vc, b, A, T = range_m, closing_speed_mps, lead_decel_mps2, available_decel_mps2, delay_s
+    if b < 0.0:
+        b = 0.0
     if not vc > 0.0 or not b < A:
         return None
-    ve = max(float(ego_speed_mps), vc)  # the lead does not reverse: a low speed is no excuse
+    ve = ego_speed_mps if ego_speed_mps > vc else vc  # the lead does not reverse: a low speed is no excuse
     vl = ve - vc
     if vl > 0.0 and b <= 0.0:
         return None  # a lead that does not brake never stops
@@ -626,7 +627,7 @@ class TtcScorer(RiskScorer):
             return ttc - cfg.brake_delay_s - cfg.no_range_brake_margin_s
         ttb = time_to_brake_s(r, vc, a, cfg.available_decel_mps2, cfg.brake_delay_s,
                               cfg.standstill_margin_m)
-        if self._ego_v is not None:
+        if self._ego_v is not None and a > 0.0 and vc > 0.0:  # else step 6 alone (6c: None)
             ttb_stop = time_to_brake_lead_stops_s(r, vc, a, self._ego_v, cfg.available_decel_mps2,
                                                   cfg.brake_delay_s, cfg.standstill_margin_m)
             if ttb_stop is not None and ttb_stop > ttb:

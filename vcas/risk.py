@@ -76,9 +76,10 @@ Scorer ``ttc`` (default): last-moment braking and a forward collision warning
        itself first); TTB = -T when K <= 0 while closing, or A <= a (too late already). TTB falls 1:1 with time while the motion stays as it is, and
        a_req >= A exactly when TTB <= 0. Without a range: TTB = TTC_eff - T -
        no_range_brake_margin_s.
-    6b. Blind near zone, dead-reckoned: closer than near_range_m the box bottom leaves the image
-       and range and closing speed jump (a car 3 m ahead seems to open at 4 m), and at low closing
-       speeds the last moment lies in that zone (CCRs 10 km/h: 0.75 m). The frame a candidate
+    6b. Blind near zone, dead-reckoned: about 3.5 m ahead the box bottom leaves the image (the
+       default rig) and range and closing speed jump (a car 3 m ahead seems to open at 4 m), and
+       at low closing speeds the last moment lies in that zone (CCRs 10 km/h: 0.75 m);
+       near_range_m (4.5 m) leaves a margin for a jittered range. The frame a candidate
        first has r <= near_range_m while closing (v_c > 0, TTC_eff <= ttc_warn_s) stores its TTB
        (after 6c and 7b) and time t_e; from then on, until the track is no longer a candidate,
        its TTB is TTB(t_e) - (t - t_e), whatever perception measures (the motion at the entry

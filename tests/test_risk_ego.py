@@ -189,12 +189,12 @@ def _closing(t_s, r, vc=2.8, tid=1):
 
 
 def test_near_zone_dead_reckons_the_ttb_from_the_entry():
-    """CCRs 10 km/h: the track enters the near zone at 3.4 m, then its box leaves the image and
+    """CCRs 10 km/h: the track enters the near zone, then its box leaves the image and
     range and closing speed jump (opening at 4 m). The TTB goes on falling 1 s/s from the entry."""
     sc = TtcScorer()
     dt = 1 / 30
     t, r, vc = 0.0, 6.0, 2.8
-    while r > CFG.near_range_m + 0.05:
+    while r > CFG.near_range_m:
         sc.assess([_closing(t, r, vc)], t)
         t += dt
         r -= vc * dt

@@ -602,8 +602,9 @@ class TtcScorer(RiskScorer):
         self._fcw_until: float | None = None  # the warning shows until this time
 
     @staticmethod
-    def _ttc(r, rho, vc_fallback, a_eff):
-        """Steps 3-4: (TTC_eff, TTC at constant velocity, closing speed) from range and rate."""
+    def _ttc(r, rho, vc_fallback, a_eff, cv=True):
+        """Steps 3-4: (TTC_eff, TTC at constant velocity, closing speed) from range and rate
+        (``cv=False``: the constant-velocity TTC is not needed and not computed, None)."""
         if r is not None and rho is not None:
             vc = r * rho
         elif r is not None and vc_fallback is not None:
@@ -612,9 +613,13 @@ class TtcScorer(RiskScorer):
             vc = None
         if r is not None and vc is not None:
             ttc = ttc_kinematic_s(r, vc, a_eff)
+            ttc = None if math.isnan(ttc) else float(ttc)
+            if not cv:
+                return ttc, None, vc
+            if a_eff == 0.0:
+                return ttc, ttc, vc
             ttc_cv = ttc_kinematic_s(r, vc, 0.0)
-            return (None if math.isnan(ttc) else float(ttc),
-                    None if math.isnan(ttc_cv) else float(ttc_cv), vc)
+            return ttc, None if math.isnan(ttc_cv) else float(ttc_cv), vc
         # no range: the (scale) rate alone, constant velocity
         t = (1.0 / rho) if rho is not None and rho > 0 else None
         return t, t, None
@@ -681,7 +686,7 @@ class TtcScorer(RiskScorer):
         rho = None if rho_best is None else rho_best - cfg.rate_sigma_margin * (
             info.rate_std_per_s or 0.0 if info.rate_per_s is not None else 0.0)
         ttc, ttc_cv, vc = self._ttc(r, rho, info.closing_speed_mps, a_eff)
-        ttc_best = self._ttc(r, rho_best, info.closing_speed_mps, a_rep)[0]
+        ttc_best = self._ttc(r, rho_best, info.closing_speed_mps, a_rep, False)[0]
         ttb = self._ttb(r, vc, a_eff, ttc)
         if ttb_cap_s is not None and (ttb is None or ttb > ttb_cap_s):
             ttb = ttb_cap_s  # step 7b: held while a threat is shown
@@ -692,7 +697,7 @@ class TtcScorer(RiskScorer):
         # the warning (step 9) counts only a significant closing acceleration: a driver warned
         # by noise learns to ignore the warning
         ttb_fcw = ttb if a_fcw >= a_eff or near_ttb_s is not None else self._ttb(
-            r, vc, a_fcw, self._ttc(r, rho, info.closing_speed_mps, a_fcw)[0])
+            r, vc, a_fcw, self._ttc(r, rho, info.closing_speed_mps, a_fcw, False)[0])
         c = w_ov * brake_confidence_of_ttb(ttb, cfg)
         a_req = None
         if r is not None and vc is not None:

@@ -352,9 +352,10 @@ class _Bench:
         bus_faults = opts.faults.bus_faults
         self.delayed = any(f.name == "delay" for f in bus_faults)
         # on socketcan each node receives only what it reads (kernel filters, fewer system
-        # calls): the gateway and the vehicle the ECU status, the ECU requests and dynamics
-        status = ["BRAKE_ECU_STATUS"] + (["BRAKE_ECU_STATUS_AUTH", "BRAKE_ECU_STATUS_SYNC"]
-                                         if self.secoc is not None else [])
+        # calls): the gateway the ECU status and dynamics (the ego speed for perception), the
+        # vehicle the ECU status, the ECU requests and dynamics
+        status = ["BRAKE_ECU_STATUS", "VEHICLE_DYNAMICS"] + (
+            ["BRAKE_ECU_STATUS_AUTH", "BRAKE_ECU_STATUS_SYNC"] if self.secoc is not None else [])
         self.gw_bus = bus.adopt(TapBus(bus.open(status), "gateway", clock=clock,
                                        db=db, faults=bus_faults, seed=self.bench.sensor.seed + 17))
         self.veh_bus = bus.adopt(TapBus(bus.open(["BRAKE_ECU_STATUS"]), "vehicle", clock=clock))
@@ -431,6 +432,8 @@ class _Bench:
             self.backend = PerceptionBackend(self.rig, s.fps_hz, b.scorer, tracker=app.tracker,
                                              motion=app.motion, brakelight=app.brakelight,
                                              risk=app.risk, classes=app.detector)
+        # the ego speed as a car gives it: VEHICLE_DYNAMICS on the bus, read by the gateway
+        self.backend.ego_speed_source = self.supervisor.ego_speed_mps
         self.world = World(self.opts.scenario)
         self.end = _End(self.opts.scenario, self.bench, self.world)
         veh_secoc = None

@@ -220,21 +220,17 @@ def test_backup_never_arms_in_a_fault_free_run_and_changes_nothing(tmp_path):
     assert both["min_gap_m"] >= rep["min_gap_m"] - 1e-6
 
 
-#: the digest of ccrs-ecu-silent recorded before the PWM module existed (tests/data/
-#: hil_golden.json at commit bef0efd): with pwm_brake=none the bench is still that bench
-BEFORE_MODULE = {"report_sha256": "a28c3c41cad45fc5f3ea3322213414fd46b1dcc40b71f243eb91dc661bde30af",
-                 "trace_sha256": "eebafedfccd6437886c70270b74d6a5a7406313033c2c8f1cb9f0fa9a90f2c89"}
-NEW_KEYS = ("brake_channels", "state_changes")
-
-
-def test_none_reproduces_the_bench_before_the_module(tmp_path):
-    from tests.test_hil_golden import VOLATILE
-
+def test_none_leaves_the_ego_to_the_can_channel_alone_while_the_pin_brakes(tmp_path):
+    # ecu-silent with the module off: the supervisor still drives the PWM pin (its own decision),
+    # but nothing in the vehicle follows it, and the ego's deceleration is the ECU's alone. (When
+    # the module was added, this run's trace and report were checked equal, byte for byte, to the
+    # bench before the module at bef0efd; later braking changes moved both.)
     rep, out = _run(tmp_path, "none", "none", ["ecu-silent:1.2"],
                     sets=("ego_speed_kmh=20", "ttc_start_s=2.5"))
-    rep = json.loads((out / "report.json").read_text())
-    kept = json.dumps({k: v for k, v in rep.items() if k not in VOLATILE + NEW_KEYS},
-                      sort_keys=True)
-    assert hashlib.sha256((out / "trace.log").read_bytes()).hexdigest() == \
-        BEFORE_MODULE["trace_sha256"]
-    assert hashlib.sha256(kept.encode()).hexdigest() == BEFORE_MODULE["report_sha256"]
+    ch = rep["brake_channels"]
+    assert ch["pwm_brake"] == "none" and ch["braked_by"] in ("can", "none")
+    assert ch["pwm"]["peak_decel_mps2"] == 0.0 and ch["pwm"]["first_applied_t_s"] is None
+    assert rep["state_changes"]["PWM_ACTIVE"][-1][1] == "ON"  # the pin was driven
+    backup, _ = _run(tmp_path, "backup", "backup", ["ecu-silent:1.2"],
+                     sets=("ego_speed_kmh=20", "ttc_start_s=2.5"))
+    assert backup["brake_channels"]["pwm"]["peak_decel_mps2"] > 0.0

@@ -76,9 +76,31 @@ Scorer ``ttc`` (default): last-moment braking and a forward collision warning
        itself first); TTB = -T when K <= 0 while closing, or A <= a (too late already). TTB falls 1:1 with time while the motion stays as it is, and
        a_req >= A exactly when TTB <= 0. Without a range: TTB = TTC_eff - T -
        no_range_brake_margin_s.
-    6b. Near floor: a closing candidate (v_c > 0, TTC_eff <= ttc_warn_s) at r <= near_range_m
-       gets TTB <= partial_lead_s / 2 (PARTIAL, c halfway to FULL): closer, the box bottom leaves the image and range
-       and closing speed jump; at low closing speeds the last moment lies in that blind zone.
+    6b. Blind near zone, dead-reckoned: about 3.5 m ahead the box bottom leaves the image (the
+       default rig) and range and closing speed jump (a car 3 m ahead seems to open at 4 m), and
+       at low closing speeds the last moment lies in that zone (CCRs 10 km/h: 0.75 m);
+       near_range_m (4.5 m) leaves a margin for a jittered range. The frame a candidate
+       first has r <= near_range_m while closing (v_c > 0, TTC_eff <= ttc_warn_s) stores its TTB
+       (after 6c and 7b) and time t_e; from then on, until the track is no longer a candidate,
+       its TTB is TTB(t_e) - (t - t_e), whatever perception measures (the motion at the entry
+       held: TTB falls 1:1 with time, step 6).
+    6c. With the ego's speed v_e (``assess(..., ego_speed_mps=...)``: VEHICLE_DYNAMICS as the
+       gateway reads it; unknown, stale or not a finite number >= 0: skipped) the lead's own
+       speed is known, so a lead that stops before the relative motion would is not assumed to
+       brake for ever. With b = a (the closing acceleration: the lead's deceleration while the
+       ego holds its speed), v_e' = max(v_e, v_c) (the lead does not reverse: a low ego speed is
+       no excuse) and v_l = v_e' - v_c the lead's speed::
+
+           d_l = v_l^2 / (2 b)     (0 for v_l = 0)   the lead's stopping distance
+           s_stop = (r - m + d_l - v_e'^2 / (2 A)) / v_e'   the ego stops m behind it
+           t_l = v_l / b,  t_x = (A s_stop + v_c) / (A - b)
+
+       t_x is when braking from s_stop would end the relative motion were the lead still
+       moving. If t_x >= t_l the lead stops first, the final gap is the smallest one and
+       TTB = s_stop - T (>= the relative TTB of step 6, equal at t_x = t_l); else the relative
+       motion stops first, while the lead moves, and step 6 is exact. Skipped (step 6 alone)
+       when not closing, b >= A, or the lead moves and does not brake (b <= 0). Both forms fall
+       with range, rise with neither closing speed nor b (property-tested against brute force).
     7. Brake confidence, piecewise linear and non-increasing in TTB::
 
            TTB >= fcw_lead_s: 0;  partial_lead_s: brake_confidence (0.6);  0: full_confidence
@@ -98,11 +120,14 @@ Scorer ``ttc`` (default): last-moment braking and a forward collision warning
        noisy frame cannot brake), release rate limit c(t) >= c(t-1) - release_rate_per_s * dt.
     9. Forward collision warning (``RiskAssessment.warning``, its own output): raw when a
        candidate with w_ov >= fcw_min_overlap_weight has TTB <= fcw_lead_s, its TTB computed with
-       a_c only where significant (z >= z1, as the reported TTC; no memory), and its lateral
+       a_c only where significant (see below; no memory), and its lateral
        position |y| <= ego_width_m / 2 + corridor_margin_m + fcw_target_half_width_m (a car
        passed in the next lane covers the near corridor in the image) (the time a driver
        needs, 1.2 s, plus partial_lead_s and a margin before the first brake request) and
-       TTC_eff <= ttc_warn_s; on after fcw_debounce_frames raw frames in a row, or at once while
+       TTC_eff <= ttc_warn_s. Its evidence is stricter than the brake's (a driver warned by noise
+       learns to ignore the warning): a_c counts only from z >= fcw_accel_min_sigma (2), and
+       only a track that was a candidate fcw_min_track_frames (10) frames in a row can warn (a
+       young track's rate is its first noisy guess). On after fcw_debounce_frames raw frames in a row, or at once while
        the confidence is >= brake_confidence (a brake request always warns); off once neither
        has held for fcw_hold_s.
     No candidate / not closing -> confidence 0, no warning, valid True. Every step is monotone: a
@@ -134,6 +159,7 @@ __all__ = [
     "brake_confidence_of_ttb",
     "make_scorer",
     "required_decel_now_mps2",
+    "time_to_brake_lead_stops_s",
     "time_to_brake_s",
 ]
 
@@ -167,8 +193,8 @@ class RiskConfig:
     standstill_margin_m: float = 0.5  # gap to keep when stopped
     partial_lead_s: float = 0.2  # PARTIAL this long before the last moment (staging)
     # step 6b: closer than this the box bottom leaves the image (default rig) and range and
-    # closing speed become unreliable: a closing in-path object gets at least PARTIAL here
-    near_range_m: float = 3.5
+    # closing speed become unreliable: a closing in-path object's TTB is dead-reckoned here
+    near_range_m: float = 4.5  # step 6b: the TTB is dead-reckoned from here on
     ttb_hold_confidence: float = 0.4  # step 7b: from this shown confidence on, TTB is held ...
     ttb_rise_per_s: float = 1.0  # ... and may rise at most this fast (1: held at its minimum)
     full_overshoot_s: float = 0.25  # confidence 1 this long after the last moment
@@ -179,6 +205,12 @@ class RiskConfig:
     # lane, cut by the tile edge, can cover the near corridor in the image)
     fcw_target_half_width_m: float = 0.45
     fcw_debounce_frames: int = 2  # raw warning frames in a row before it shows
+    # the warning counts a closing acceleration from this many std (a 1-std estimate is noise
+    # one frame in six; a driver warned by noise learns to ignore the warning)
+    fcw_accel_min_sigma: float = 2.0
+    # ... and only from a track scored this many frames in a row (a young track's closing rate
+    # is its first noisy guess; 10 frames = 0.33 s at 30 fps)
+    fcw_min_track_frames: int = 10
     fcw_hold_s: float = 1.0  # the warning stays this long after its last cause
     closing_accel_min_sigma: float = 0.3  # a_c counts from this many std ...
     closing_accel_full_sigma: float = 1.0  # ... fully from this many (linear between)
@@ -219,6 +251,8 @@ class RiskConfig:
                              f"{self.partial_lead_s}, {self.fcw_lead_s}")
         if not 0 <= self.closing_accel_min_sigma < self.closing_accel_full_sigma:
             raise ValueError("need 0 <= closing_accel_min_sigma < closing_accel_full_sigma")
+        if self.fcw_accel_min_sigma < 0:
+            raise ValueError("fcw_accel_min_sigma must be >= 0")
         if not 0 <= self.fcw_min_overlap_weight <= 1:
             raise ValueError("fcw_min_overlap_weight must lie in [0, 1]")
         for k in ("available_decel_mps2", "paper_accel_full_kmh", "release_rate_per_s",
@@ -232,7 +266,8 @@ class RiskConfig:
                   "fcw_target_half_width_m"):
             if getattr(self, k) < 0:
                 raise ValueError(f"{k} must be >= 0")
-        for k, lo in (("max_coast_frames", 0), ("debounce_frames", 1), ("fcw_debounce_frames", 1)):
+        for k, lo in (("max_coast_frames", 0), ("debounce_frames", 1), ("fcw_debounce_frames", 1),
+                      ("fcw_min_track_frames", 1)):
             if isinstance(getattr(self, k), bool) or not isinstance(getattr(self, k), int) \
                     or getattr(self, k) < lo:
                 raise ValueError(f"{k} must be an integer >= {lo}")
@@ -429,6 +464,34 @@ def time_to_brake_s(range_m: float, closing_speed_mps: float, closing_accel_mps2
     return (-v + math.sqrt(disc)) / a - T
 
 
+def time_to_brake_lead_stops_s(range_m: float, closing_speed_mps: float, lead_decel_mps2: float,
+                               ego_speed_mps: float, available_decel_mps2: float, delay_s: float,
+                               margin_m: float) -> float | None:
+    """Step 6c of the ttc scorer: TTB (s) when the lead comes to a stop before the relative motion
+    would (the stopping-distance form, from the ego's own speed); None when the relative motion
+    stops first (while the lead still moves: :func:`time_to_brake_s` is exact then), the target
+    is not closing, or the lead does not brake. Never below what :func:`time_to_brake_s` gives
+    for the same lead deceleration."""
+    r, vc, b, A, T = range_m, closing_speed_mps, lead_decel_mps2, available_decel_mps2, delay_s
+    if b < 0.0:
+        b = 0.0
+    if not vc > 0.0 or not b < A:
+        return None
+    ve = ego_speed_mps if ego_speed_mps > vc else vc  # the lead does not reverse: a low speed is no excuse
+    vl = ve - vc
+    if vl > 0.0 and b <= 0.0:
+        return None  # a lead that does not brake never stops
+    d_lead = vl * vl / (2.0 * b) if vl > 0.0 else 0.0
+    s = (r - margin_m + d_lead - ve * ve / (2.0 * A)) / ve
+    if not math.isfinite(s):
+        return None  # a deceleration too small to stop the lead in any distance we know of
+    if s <= 0.0:
+        return s - T  # too late even for a brake acting now (both forms say so)
+    t_lead = vl / b if vl > 0.0 else 0.0
+    t_rel = (A * s + vc) / (A - b)  # relative standstill of that braking, were the lead still moving
+    return s - T if t_rel >= t_lead else None
+
+
 def brake_confidence_of_ttb(ttb_s: float | None, config: RiskConfig = RiskConfig()) -> float:
     """Step 7 of the ttc scorer: piecewise linear, non-increasing in TTB; None/NaN -> 0."""
     cfg = config
@@ -460,6 +523,7 @@ class RiskScorer:
 
     def __init__(self, config: RiskConfig = RiskConfig()) -> None:
         self.config = config
+        self._ego_v: float | None = None  # the ego's speed (m/s) of the frame being assessed
 
     def reset(self) -> None:
         pass
@@ -472,9 +536,16 @@ class RiskScorer:
         return [i for i in infos if i.role in roles and i.in_corridor
                 and i.time_since_update <= cfg.max_coast_frames]
 
-    def assess(self, infos, timestamp_s: float, frame_index: int = 0) -> RiskAssessment:
+    def assess(self, infos, timestamp_s: float, frame_index: int = 0,
+               ego_speed_mps: float | None = None) -> RiskAssessment:
+        """``ego_speed_mps``: the ego's speed as the vehicle reports it (None: unknown; a value
+        that is not a finite number >= 0 counts as unknown). Only the ``ttc`` scorer uses it
+        (step 6c); without it every decision is the relative one."""
         if not math.isfinite(timestamp_s):
             return RiskAssessment.invalid(0.0, frame_index, self.name, "timestamp is not finite")
+        v = ego_speed_mps
+        self._ego_v = float(v) if isinstance(v, (int, float)) and not isinstance(v, bool) \
+            and math.isfinite(v) and v >= 0 else None
         return self._assess(self.candidates(_infos(infos)), timestamp_s, frame_index)
 
     def _assess(self, cands: list[TrackInfo], t: float, k: int) -> RiskAssessment:  # pragma: no cover
@@ -526,11 +597,14 @@ class TtcScorer(RiskScorer):
         self._fcw_run = 0  # raw warning frames in a row
         self._a_mem: dict[int, tuple[float, float]] = {}  # track -> (a_eff, time) step 2b
         self._ttb_mem: dict[int, tuple[float, float]] = {}  # track -> (TTB, time) step 7b
+        self._near: dict[int, tuple[float, float]] = {}  # track -> (TTB, time) at entry, step 6b
+        self._age: dict[int, int] = {}  # track -> frames in a row as a candidate (step 9)
         self._fcw_until: float | None = None  # the warning shows until this time
 
     @staticmethod
-    def _ttc(r, rho, vc_fallback, a_eff):
-        """Steps 3-4: (TTC_eff, TTC at constant velocity, closing speed) from range and rate."""
+    def _ttc(r, rho, vc_fallback, a_eff, cv=True):
+        """Steps 3-4: (TTC_eff, TTC at constant velocity, closing speed) from range and rate
+        (``cv=False``: the constant-velocity TTC is not needed and not computed, None)."""
         if r is not None and rho is not None:
             vc = r * rho
         elif r is not None and vc_fallback is not None:
@@ -539,15 +613,19 @@ class TtcScorer(RiskScorer):
             vc = None
         if r is not None and vc is not None:
             ttc = ttc_kinematic_s(r, vc, a_eff)
+            ttc = None if math.isnan(ttc) else float(ttc)
+            if not cv:
+                return ttc, None, vc
+            if a_eff == 0.0:
+                return ttc, ttc, vc
             ttc_cv = ttc_kinematic_s(r, vc, 0.0)
-            return (None if math.isnan(ttc) else float(ttc),
-                    None if math.isnan(ttc_cv) else float(ttc_cv), vc)
+            return ttc, None if math.isnan(ttc_cv) else float(ttc_cv), vc
         # no range: the (scale) rate alone, constant velocity
         t = (1.0 / rho) if rho is not None and rho > 0 else None
         return t, t, None
 
     def _ttb(self, r, vc, a, ttc):
-        """Step 6 (TTB) for one candidate; None when no collision is predicted."""
+        """Steps 6 and 6c (TTB) for one candidate; None when no collision is predicted."""
         cfg = self.config
         if ttc is None or ttc > cfg.ttc_warn_s:
             return None
@@ -555,10 +633,15 @@ class TtcScorer(RiskScorer):
             return ttc - cfg.brake_delay_s - cfg.no_range_brake_margin_s
         ttb = time_to_brake_s(r, vc, a, cfg.available_decel_mps2, cfg.brake_delay_s,
                               cfg.standstill_margin_m)
+        if self._ego_v is not None and a > 0.0 and vc > 0.0:  # else step 6 alone (6c: None)
+            ttb_stop = time_to_brake_lead_stops_s(r, vc, a, self._ego_v, cfg.available_decel_mps2,
+                                                  cfg.brake_delay_s, cfg.standstill_margin_m)
+            if ttb_stop is not None and ttb_stop > ttb:
+                ttb = ttb_stop
         return None if ttb == math.inf else ttb
 
-    def evaluate(self, info: TrackInfo, a_floor_mps2: float = 0.0, ttb_cap_s: float | None = None
-                 ) -> tuple[float, float | None, RiskReason, dict]:
+    def evaluate(self, info: TrackInfo, a_floor_mps2: float = 0.0, ttb_cap_s: float | None = None,
+                 near_ttb_s: float | None = None) -> tuple[float, float | None, RiskReason, dict]:
         """Steps 1-7 for one candidate: (confidence, TTC_eff reported, reason, details). The
         decisions use the conservative closing rate (``details["ttb_s"]``, the time to brake),
         the reported TTC is the best estimate (no sigma margin), both with the closing
@@ -567,7 +650,8 @@ class TtcScorer(RiskScorer):
         w_ov = min(1.0, info.corridor_overlap / cfg.corridor_full_overlap) ** 2
         a_meas = info.closing_accel_mps2
         a_std = info.closing_accel_std_mps2
-        a_eff = a_rep = 0.0  # decisions / reported TTC (only a significant a_c: z >= z1)
+        # decisions / reported TTC (only a significant a_c: z >= z1) / warning (z >= z_fcw)
+        a_eff = a_rep = a_fcw = 0.0
         if a_meas is not None and a_std is not None and a_meas > 0:
             # closing faster only: a negative a_c is mostly our own braking, and counting it
             # would call the threat gone while the brake that makes it so is still needed.
@@ -577,10 +661,12 @@ class TtcScorer(RiskScorer):
             lo, hi = cfg.closing_accel_min_sigma, cfg.closing_accel_full_sigma
             a_eff = a_meas * min(1.0, max(0.0, (z - lo) / (hi - lo)))
             a_rep = a_meas if z >= hi else 0.0
+            a_fcw = a_meas if z >= cfg.fcw_accel_min_sigma else 0.0
         a_from_light = info.brake_light == "on" and cfg.brake_light_decel_mps2 > a_eff
         if a_from_light:
             a_eff = cfg.brake_light_decel_mps2
         a_rep = max(a_rep, cfg.brake_light_decel_mps2 if info.brake_light == "on" else 0.0)
+        a_fcw = max(a_fcw, cfg.brake_light_decel_mps2 if info.brake_light == "on" else 0.0)
         a_eff = max(a_eff, a_floor_mps2)  # the lead's braking seen before ours masked it
         r = info.range_m
         # the closing rate rho = 1/TTC; for the decisions lowered by its uncertainty: a young or
@@ -591,7 +677,7 @@ class TtcScorer(RiskScorer):
             rho_best = info.rate_per_s
         elif info.ttc_s is not None:
             rho_best = 1.0 / max(info.ttc_s, 1e-3)
-        if ttb_cap_s is None and a_eff <= 0 and (rho_best is None or rho_best <= 0) and not (
+        if ttb_cap_s is None and near_ttb_s is None and a_eff <= 0 and (rho_best is None or rho_best <= 0) and not (
                 rho_best is None and r is not None and (info.closing_speed_mps or 0.0) > 0):
             # not closing and not closing faster: no collision predicted (the common case)
             return 0.0, None, RiskReason.NONE, {"a_eff_mps2": a_eff, "overlap_weight": w_ov,
@@ -600,17 +686,18 @@ class TtcScorer(RiskScorer):
         rho = None if rho_best is None else rho_best - cfg.rate_sigma_margin * (
             info.rate_std_per_s or 0.0 if info.rate_per_s is not None else 0.0)
         ttc, ttc_cv, vc = self._ttc(r, rho, info.closing_speed_mps, a_eff)
-        ttc_best = self._ttc(r, rho_best, info.closing_speed_mps, a_rep)[0]
+        ttc_best = self._ttc(r, rho_best, info.closing_speed_mps, a_rep, False)[0]
         ttb = self._ttb(r, vc, a_eff, ttc)
-        if ttb is not None and r is not None and vc is not None and vc > 0 \
-                and r <= cfg.near_range_m and ttb > cfg.partial_lead_s / 2:
-            ttb = cfg.partial_lead_s / 2  # step 6b: PARTIAL before perception goes blind
         if ttb_cap_s is not None and (ttb is None or ttb > ttb_cap_s):
             ttb = ttb_cap_s  # step 7b: held while a threat is shown
+        near_entry = (near_ttb_s is None and ttb is not None and r is not None and vc is not None
+                      and vc > 0 and r <= cfg.near_range_m)
+        if near_ttb_s is not None:
+            ttb = near_ttb_s  # step 6b: blind near zone, dead-reckoned from the entry
         # the warning (step 9) counts only a significant closing acceleration: a driver warned
         # by noise learns to ignore the warning
-        ttb_fcw = ttb if a_rep >= a_eff else self._ttb(
-            r, vc, a_rep, self._ttc(r, rho, info.closing_speed_mps, a_rep)[0])
+        ttb_fcw = ttb if a_fcw >= a_eff or near_ttb_s is not None else self._ttb(
+            r, vc, a_fcw, self._ttc(r, rho, info.closing_speed_mps, a_fcw, False)[0])
         c = w_ov * brake_confidence_of_ttb(ttb, cfg)
         a_req = None
         if r is not None and vc is not None:
@@ -622,6 +709,7 @@ class TtcScorer(RiskScorer):
         reason = RiskReason.NONE if c <= 0 else (
             RiskReason.CLOSING_ACCEL if accel_matters else RiskReason.TTC)
         details = {"a_eff_mps2": a_eff, "a_req_mps2": a_req, "ttb_s": ttb, "ttb_fcw_s": ttb_fcw,
+                   "near_entry": near_entry, "near": near_ttb_s is not None,
                    "overlap_weight": w_ov, "brake_light_prior": a_from_light,
                    "ttc_conservative_s": ttc}
         return float(min(1.0, max(0.0, c))), ttc_best, reason, details
@@ -647,14 +735,19 @@ class TtcScorer(RiskScorer):
                 if self._last_c >= cfg.brake_confidence else 0.0
             held = self._ttb_mem.get(info.track_id) if self._last_c >= cfg.ttb_hold_confidence else None
             cap = None if held is None else held[0] + (cfg.ttb_rise_per_s - 1.0) * max(0.0, t - held[1])
-            c, ttc, reason, det = self.evaluate(info, floor, cap)
+            near = self._near.get(info.track_id)
+            near_ttb = None if near is None else near[0] - max(0.0, t - near[1])
+            c, ttc, reason, det = self.evaluate(info, floor, cap, near_ttb)
             mem[info.track_id] = (det["a_eff_mps2"], t)
+            if det.get("near_entry"):
+                self._near[info.track_id] = (det["ttb_s"], t)
             if det.get("ttb_s") is not None:
                 self._ttb_mem[info.track_id] = (det["ttb_s"], t)
             else:
                 self._ttb_mem.pop(info.track_id, None)
+            age = self._age[info.track_id] = self._age.get(info.track_id, 0) + 1
             ttb = det.get("ttb_fcw_s")
-            if ttb is not None and ttb <= cfg.fcw_lead_s \
+            if ttb is not None and ttb <= cfg.fcw_lead_s and age >= cfg.fcw_min_track_frames \
                     and det["overlap_weight"] >= cfg.fcw_min_overlap_weight \
                     and (info.lateral_m is None or abs(info.lateral_m) <= fcw_lateral_m):
                 fcw_raw = True
@@ -666,6 +759,8 @@ class TtcScorer(RiskScorer):
         for tid in [i for i in mem if mem[i][1] < t]:  # tracks no longer candidates
             del mem[tid]
             self._ttb_mem.pop(tid, None)
+            self._near.pop(tid, None)
+            self._age.pop(tid, None)
         # 8. temporal: rise debounce + release rate limit
         self._raw.append(c_raw)
         c_deb = min(self._raw) if len(self._raw) == self._raw.maxlen else 0.0

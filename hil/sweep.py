@@ -348,6 +348,24 @@ class _State:
     resumed: int = 0
 
 
+def _jobs(specs, out_dir: Path, scorer, sensor, config_data, bench_data, plots) -> list[tuple]:
+    """One worker job per run, with the key its settings and the code give (``--resume``)."""
+    code = code_fingerprint()
+    jobs_list = []
+    for s in specs:
+        bench = merge(bench_data or {}, s.bench)
+        spec_data = {"scenario": {"name": s.scenario.name, **s.scenario.parameters()},
+                     "scorer": scorer, "sensor": sensor, "config": config_data or {},
+                     "bench": bench, "plots": plots, "code": code}
+        if s.faults:
+            spec_data["faults"] = list(s.faults)
+        key = _run_key(spec_data)
+        jobs_list.append((s.scenario, str(out_dir / "runs" / s.run_id), scorer, sensor,
+                          config_data or {}, bench, plots, key, s.run_id, dict(s.tags),
+                          tuple(s.faults)))
+    return jobs_list
+
+
 def run_sweep(name: str, out_dir: Path, *, jobs: int = 2, scorer: str = "ttc",
               sensor: str = "objects", config_data: dict | None = None,
               bench_data: dict | None = None, plots: bool = False, progress: bool = True,
@@ -367,19 +385,7 @@ def run_sweep(name: str, out_dir: Path, *, jobs: int = 2, scorer: str = "ttc",
     out_dir = Path(out_dir)
     make_out_dir(out_dir)
     make_out_dir(out_dir / "runs", option="--out (its runs/ folder)")
-    code = code_fingerprint()
-    jobs_list = []
-    for s in specs:
-        bench = merge(bench_data or {}, s.bench)
-        spec_data = {"scenario": {"name": s.scenario.name, **s.scenario.parameters()},
-                     "scorer": scorer, "sensor": sensor, "config": config_data or {},
-                     "bench": bench, "plots": plots, "code": code}
-        if s.faults:
-            spec_data["faults"] = list(s.faults)
-        key = _run_key(spec_data)
-        jobs_list.append((s.scenario, str(out_dir / "runs" / s.run_id), scorer, sensor,
-                          config_data or {}, bench, plots, key, s.run_id, dict(s.tags),
-                          tuple(s.faults)))
+    jobs_list = _jobs(specs, out_dir, scorer, sensor, config_data, bench_data, plots)
     st = _State(specs)
     old = read_results(out_dir / "results.jsonl") if resume else []
     by_key = {r["key"]: r for r in old if r.get("outcome") != "error"}

@@ -520,13 +520,13 @@ class BrakeRequester(can.Listener):
         self._receiver = E2EReceiver(st, config.e2e_config())
         # VEHICLE_DYNAMICS (optional: a DBC without it, or without its E2E ids, gives no ego
         # speed): E2E-checked like the status, with the same timeout; its EGO_SPEED goes to
-        # perception (ego_speed_mps), nothing here acts on it. Not with [can] secoc: the gateway
-        # verifies only BRAKE_ECU_STATUS, and an unauthenticated speed must not shape a brake
-        # decision there (perception then decides without it, as before)
+        # perception (ego_speed_mps), nothing here acts on it. With [can] secoc only frames whose
+        # authenticator verified reach it (GatewaySecOC.rx verifies VEHICLE_DYNAMICS too): an
+        # unauthenticated speed must not shape a brake decision
         self._dyn_msg = self._dyn_id = self._dyn_receiver = None
         try:
             dyn = db.get_message_by_name(DYNAMICS)
-            if data_id_list(dyn) is not None and not config.secoc:
+            if data_id_list(dyn) is not None:
                 self._dyn_msg, self._dyn_id = dyn, (dyn.frame_id, dyn.is_extended_frame)
                 self._dyn_receiver = E2EReceiver(dyn, config.e2e_config())
         except (KeyError, ValueError):
@@ -799,7 +799,7 @@ class BrakeRequester(can.Listener):
             self._on_foreign_request(msg, now)
         secoc = self._request.secoc
         if secoc is not None and not msg.is_error_frame:
-            # [can] secoc: only authenticated BRAKE_ECU_STATUS frames reach the E2E receiver
+            # [can] secoc: only authenticated status and dynamics frames reach the E2E receivers
             with self._secoc_rx_lock:
                 msgs = secoc.rx.receive(now, [msg])
             for m in msgs:

@@ -24,13 +24,14 @@ from vcas.errors import ConfigError
 __all__ = ["GATEWAY_PROTECTED", "GatewaySecOC"]
 
 GATEWAY_PROTECTED = ("VCAS_BRAKE_REQUEST",)
-#: what the gateway monitors and must be able to trust
-GATEWAY_VERIFIED = ("BRAKE_ECU_STATUS",)
+#: what the gateway monitors and must be able to trust: the ECU's status, and the vehicle's
+#: dynamics whose ego speed shapes the brake decision (vcas.risk's stopping-distance form)
+GATEWAY_VERIFIED = ("BRAKE_ECU_STATUS", "VEHICLE_DYNAMICS")
 
 
 class GatewaySecOC:
     """``split(frame_id, payload, now_s) -> (before, after)`` python-can messages for one
-    frame; :attr:`rx` verifies the ECU's status frames (:meth:`SecOCReceiver.receive`)."""
+    frame; :attr:`rx` verifies the ECU's status and the vehicle's dynamics frames (:meth:`SecOCReceiver.receive`)."""
 
     def __init__(self, db, keys: KeyRing, fvm: FreshnessManager | None = None, *,
                  sync_period_s: float | None = None) -> None:

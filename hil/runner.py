@@ -355,7 +355,8 @@ class _Bench:
         # calls): the gateway the ECU status and dynamics (the ego speed for perception), the
         # vehicle the ECU status, the ECU requests and dynamics
         status = ["BRAKE_ECU_STATUS", "VEHICLE_DYNAMICS"] + (
-            ["BRAKE_ECU_STATUS_AUTH", "BRAKE_ECU_STATUS_SYNC"] if self.secoc is not None else [])
+            ["BRAKE_ECU_STATUS_AUTH", "BRAKE_ECU_STATUS_SYNC", "VEHICLE_DYNAMICS_AUTH",
+             "VEHICLE_DYNAMICS_SYNC"] if self.secoc is not None else [])
         self.gw_bus = bus.adopt(TapBus(bus.open(status), "gateway", clock=clock,
                                        db=db, faults=bus_faults, seed=self.bench.sensor.seed + 17))
         self.veh_bus = bus.adopt(TapBus(bus.open(["BRAKE_ECU_STATUS"]), "vehicle", clock=clock))

@@ -17,8 +17,9 @@ Suites (:data:`SUITES`):
 * ``robustness-mini``: the same machinery on 3 scenarios x 2 x 2 x 2 noise levels x 1 seed
   (24 runs), for tests and a quick look.
 * ``faults``: every fault kind of ``hil.faults.FAULTS`` at its levels on CCRs 20, CCRs 40 and
-  CCRm 50 km/h x sensor seeds 1..3 (:mod:`hil.fault_suite`, 153 runs); run id
-  ``SCENARIO.CASE.sSEED``; writes ``faults.csv``, ``faults.md`` and ``faults_summary.md`` (no
+  CCRm 50 km/h x sensor seeds 1..3, and the attacks of ``hil.attackers`` with SecOC off and on,
+  also on fa-following-2s (:mod:`hil.fault_suite`, 273 runs); run id ``SCENARIO.CASE.sSEED``
+  (attacks ``SCENARIO.CASE.plain|secoc.sSEED``); writes ``faults.csv``, ``faults.md`` and ``faults_summary.md`` (no
   summary.png).
   ``faults-mini``: 3 of its runs (tests).
 

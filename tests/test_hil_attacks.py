@@ -175,3 +175,14 @@ def test_the_attackers_frames_are_in_the_trace_but_not_the_gateways_requests(tmp
     rep = _run(tmp_path, FA, ["forge-brake:3@0.5"])
     assert rep["frames_sent_by_node"]["attacker"]["0x100"] == rep["attack"]["data_frames_sent"]
     assert rep["brake_request_frames"] == 0 and rep["false_activation"] is False
+
+
+def test_with_secoc_the_ego_speed_still_reaches_risk(tmp_path):
+    """The gateway verifies VEHICLE_DYNAMICS with SecOC as the ECU does, so the ego speed (the
+    stopping-distance form of CCRb) is there with SecOC on: the same stop as without."""
+    off = _run(tmp_path, ("ccrb", []))
+    on = _run(tmp_path, ("ccrb", []), secoc=True)
+    assert on["gateway_stats"]["dynamics_rx"] == off["gateway_stats"]["dynamics_rx"] > 0
+    assert on["gateway_stats"]["status_secoc"]["accepted"] >= 2 * on["gateway_stats"]["dynamics_rx"] - 2
+    for k in ("outcome", "min_gap_m", "first_brake_ttc_s"):
+        assert on.get(k) == off.get(k), k

@@ -310,9 +310,13 @@ def test_requester_gives_the_ego_speed_of_usable_fresh_frames(db, requester):
     assert req.stats["dynamics_rx"] == 5
 
 
-def test_no_ego_speed_with_secoc(db, tmp_path):
-    """[can] secoc: the gateway verifies only the ECU status, so an (unauthenticated) dynamics
-    frame gives no ego speed; risk then decides without it."""
+def test_with_secoc_only_an_authenticated_dynamics_frame_gives_an_ego_speed(db, tmp_path):
+    """[can] secoc: the gateway verifies VEHICLE_DYNAMICS as it verifies the ECU status. A plain
+    (unauthenticated) dynamics frame gives no ego speed, however valid its E2E; a frame followed
+    by its authenticator from the vehicle gateway (ecu.key of `vcas keys new`) does."""
+    from dbc.freshness import FreshnessManager
+    from dbc.secoc import load_key_file
+    from dbc.secoc_link import SecOCTransmitter
     from vcas.cli import main
 
     assert main(["keys", "new", "--out-dir", str(tmp_path / "keys")]) == 0
@@ -323,7 +327,19 @@ def test_no_ego_speed_with_secoc(db, tmp_path):
                              db=db, clock=lambda: 0.0, scheduling="manual")
         for k in range(4):
             req._receive(_dyn_msg(db, k, 50.0), 0.01 * k)
-        assert req.ego_speed_mps(0.03) is None
+        assert req.ego_speed_mps(0.03) is None  # forged or not: no MAC, no speed
+        vehicle = SecOCTransmitter(db, load_key_file(tmp_path / "keys" / "ecu.key"),
+                                   FreshnessManager(), ["VEHICLE_DYNAMICS"])
+        for k in range(4, 8):
+            t = 0.01 * k
+            frame = _dyn_msg(db, k, 72.0)
+            for fid, data in vehicle.frames("VEHICLE_DYNAMICS", bytes(frame.data), t):
+                req._receive(can.Message(arbitration_id=fid, data=data, is_extended_id=False,
+                                         timestamp=t), t)
+        assert req.ego_speed_mps(0.07) == pytest.approx(20.0, abs=0.01)
+        # a frame whose authenticator never comes is held, then dropped: the speed goes stale
+        req._receive(_dyn_msg(db, 8, 10.0), 0.08)
+        assert req.ego_speed_mps(0.08) == pytest.approx(20.0, abs=0.01)
     finally:
         bus.shutdown()
 

@@ -84,7 +84,8 @@ def add_subparser(subparsers) -> argparse.ArgumentParser:
                     "NCAP tests at 100 % overlap and the false-activation cases x box jitter "
                     "0/5/10 % x dropouts 0/10/20 % x extra latency 0/50/100/150 ms x 2 seeds, "
                     "2160 runs), robustness-mini (24 runs), faults (every fault kind at its "
-                    "levels on CCRs 20/40 and CCRm 50 x 3 seeds, 153 runs, with the table "
+                    "levels on CCRs 20/40 and CCRm 50 x 3 seeds, and the five SecOC attacks "
+                    "with SecOC off and on, also on fa-following-2s, 273 runs, with the table "
                     "OUT/faults.md, .csv and faults_summary.md) or faults-mini (3 runs). Rows "
                     "stream into OUT/results.jsonl as runs finish; OUT/summary.json and "
                     "OUT/summary.png at the end, also after Ctrl-C (for the runs that finished).")

@@ -103,7 +103,7 @@ def add_subparser(subparsers) -> argparse.ArgumentParser:
                     help="keep the runs already in OUT/results.jsonl that were made with the same "
                          "settings and code, and run only the rest (default: start afresh)")
     sw.add_argument("--out", type=Path, default=None, metavar="DIR",
-                    help="output directory (default: out/sweep-SCORER, robustness suites "
+                    help="output directory (default: out/sweep-SCORER, the other suites "
                          "out/SUITE-SCORER)")
     _common(sw)
     sw.add_argument("--plots", action="store_true", help="also write report.png for every run")

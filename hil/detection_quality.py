@@ -28,6 +28,8 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from vcas.track_kalman import iou_matrix
+
 __all__ = ["IOU_MATCH", "RANGE_BINS_M", "DetectionQuality", "bin_name", "iou", "pool"]
 
 IOU_MATCH = 0.5
@@ -46,14 +48,8 @@ def _bin_of(range_m: float) -> str:
 
 
 def iou(a, b) -> float:
-    """IoU of two boxes (x1, y1, x2, y2)."""
-    ix = min(a[2], b[2]) - max(a[0], b[0])
-    iy = min(a[3], b[3]) - max(a[1], b[1])
-    if ix <= 0 or iy <= 0:
-        return 0.0
-    inter = ix * iy
-    union = (a[2] - a[0]) * (a[3] - a[1]) + (b[2] - b[0]) * (b[3] - b[1]) - inter
-    return float(inter / union) if union > 0 else 0.0
+    """IoU of two boxes (x1, y1, x2, y2): the tracker's :func:`vcas.track_kalman.iou_matrix`."""
+    return float(iou_matrix(a, b)[0, 0])
 
 
 @dataclass
@@ -110,13 +106,14 @@ class DetectionQuality:
         correct = np.zeros(len(boxes), bool)
         hit = False
         matched = 0
-        for tr in truths:
+        ious = iou_matrix(tile, [tr.xyxy for tr in truths]) if truths else None
+        for i, tr in enumerate(truths):
             b.truths += 1
             best = 0.0
             for j in range(len(boxes)):
                 if int(cams[j]) != tr.camera_id:
                     continue
-                u = iou(tile[j], tr.xyxy)
+                u = float(ious[j, i])
                 if u >= IOU_MATCH:
                     if correct[j]:
                         continue

@@ -23,7 +23,6 @@ A bin with no truth has recall ``None``; with no detection, precision ``None``.
 """
 from __future__ import annotations
 
-import math
 from dataclasses import dataclass, field
 
 import numpy as np

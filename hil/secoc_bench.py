@@ -41,10 +41,6 @@ class BenchSecOC:
     key_file: Path
     freshness: dict  # node -> freshness store path
 
-    @property
-    def ring(self) -> KeyRing:
-        return KeyRing(SecOCKey(BENCH_KEY_ID, BENCH_TEST_ONLY_KEY), role="bench")
-
 
 def provision(out_dir: Path) -> BenchSecOC:
     """``OUT/secoc/``: the bench key (mode 0600, directory 0700) and empty freshness stores."""

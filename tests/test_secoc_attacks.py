@@ -10,7 +10,6 @@ Attack counts: ``pytest --hypothesis-profile=slow`` generates >= 10,000 attack f
 """
 from __future__ import annotations
 
-import hashlib
 import uuid
 
 import can
@@ -27,6 +26,7 @@ from firmware_sim import BrakeEcu
 from firmware_sim.core import Frame
 from firmware_sim.node import EcuNode
 from firmware_sim.secoc_rx import ECU_PROTECTED, EcuSecOC
+from hil.secoc_bench import BENCH_TEST_ONLY_KEY
 
 DB = load_database()
 REQ = DB.get_message_by_name("VCAS_BRAKE_REQUEST")
@@ -35,7 +35,7 @@ LAY = secoc_layouts(DB)
 CYCLE_S = 0.010
 
 #: TEST ONLY: the bench's key, derived from a public label; never provision a vehicle with it.
-TEST_ONLY_KEY = hashlib.sha256(b"TEST-ONLY vcas secoc bench key").digest()[:16]
+TEST_ONLY_KEY = BENCH_TEST_ONLY_KEY  # the bench's key (hil.secoc_bench), TEST ONLY
 RING = KeyRing(SecOCKey(1, TEST_ONLY_KEY))
 
 SLOW = settings.get_current_profile_name() == "slow"

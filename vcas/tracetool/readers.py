@@ -248,14 +248,9 @@ class TraceReader:
             if not raw:
                 break
             self._peeked.append(raw)
-            s = raw.strip()
-            if not s:
-                continue
-            toks = s.split()
-            if s.startswith("(") and len(toks) >= 3 and "#" in toks[2] and toks[0].endswith(")"):
-                return "candump-L"
-            if _parse_default(s) is not None:
-                return "candump"
+            kind = _candump_flavour(raw)
+            if kind is not None:
+                return kind
         return "candump-L"
 
     def _sniff_candump(self) -> str:
@@ -263,14 +258,9 @@ class TraceReader:
             for i, raw in enumerate(f):
                 if i >= _SNIFF_LINES:
                     break
-                s = raw.strip()
-                if not s:
-                    continue
-                toks = s.split()
-                if s.startswith("(") and len(toks) >= 3 and "#" in toks[2] and toks[0].endswith(")"):
-                    return "candump-L"
-                if _parse_default(s) is not None:
-                    return "candump"
+                kind = _candump_flavour(raw)
+                if kind is not None:
+                    return kind
         return "candump-L"  # nothing recognisable: every line will be reported as corrupt
 
     def _iter_candump_l(self) -> Iterator[TraceFrame]:
@@ -490,6 +480,18 @@ _HEX2 = frozenset("0123456789abcdefABCDEF")
 
 def _is_byte(tok: str) -> bool:
     return len(tok) == 2 and tok[0] in _HEX2 and tok[1] in _HEX2
+
+
+def _candump_flavour(raw: str) -> str | None:
+    """"candump-L" or "candump" when ``raw`` is a frame line of that flavour, None for a line
+    that decides nothing (blank, or neither)."""
+    s = raw.strip()
+    if not s:
+        return None
+    toks = s.split()
+    if s.startswith("(") and len(toks) >= 3 and "#" in toks[2] and toks[0].endswith(")"):
+        return "candump-L"
+    return "candump" if _parse_default(s) is not None else None
 
 
 def _parse_default(s: str, strict: bool = False):

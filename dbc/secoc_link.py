@@ -120,7 +120,11 @@ class SecOCReceiver:
 
     def __init__(self, db, keys: KeyRing, fvm: FreshnessManager, messages: Iterable[str], *,
                  wall_clock: Callable[[], float] = time.time, max_pending: int = 4,
-                 history: int = 256) -> None:
+                 history: int = 256,
+                 on_reject: Callable[[str, int, float], None] | None = None) -> None:
+        """``on_reject(kind, can_id, t_s)`` is told of every frame not used: the kind (a key of
+        :attr:`counts`), the id of the frame the verdict is about and when it was received
+        (``now_s`` of its :meth:`receive` call), e.g. to list a trace's failures."""
         self.layouts = _layouts_for(db, messages)
         self.keys, self.fvm, self.wall_clock = keys, fvm, wall_clock
         self.max_pending = int(max_pending)
@@ -132,11 +136,12 @@ class SecOCReceiver:
         self._accepted: dict[str, deque[int]] = {n: deque(maxlen=history) for n in self.layouts}
         self._accepted_set: dict[str, set[int]] = {n: set() for n in self.layouts}
         self.counts: dict[str, int] = dict.fromkeys(("accepted", "synced") + KINDS, 0)
-        self.last_rejection: str | None = None
+        self.on_reject = on_reject
 
-    def _reject(self, kind: str) -> None:
+    def _reject(self, kind: str, can_id: int, t_s: float) -> None:
         self.counts[kind] += 1
-        self.last_rejection = kind
+        if self.on_reject is not None:
+            self.on_reject(kind, can_id, t_s)
 
     # -- per call ------------------------------------------------------------------------------
     def receive(self, now_s: float, frames: Iterable[Any]) -> list[Any]:
@@ -152,7 +157,7 @@ class SecOCReceiver:
                 out.append(item)
                 continue
             if remote or len(data) != 8:
-                self._reject("malformed")
+                self._reject("malformed", can_id, now_s)
                 continue
             if can_id == lay.auth_frame_id:
                 released = self._verify(lay, data, now_s, ts)
@@ -162,16 +167,18 @@ class SecOCReceiver:
             held = self._held[lay.name]
             held.append(_Held(item, data, can_id == lay.sync_frame_id, now_s, ts))
             while len(held) > self.max_pending:
-                held.popleft()
-                self._reject("unpaired")
+                self._reject_held(lay, held.popleft())
         return out
 
     def _expire(self, now_s: float) -> None:
         for name, held in self._held.items():
             limit = self.layouts[name].pair_timeout_s + 1e-9
             while held and now_s - held[0].seen_s > limit:
-                held.popleft()
-                self._reject("unpaired")
+                self._reject_held(self.layouts[name], held.popleft())
+
+    def _reject_held(self, lay: SecOCLayout, h: _Held) -> None:
+        """A held data or sync frame whose authenticator never came."""
+        self._reject("unpaired", lay.sync_frame_id if h.sync else lay.frame_id, h.seen_s)
 
     # -- one authenticator ---------------------------------------------------------------------
     def _mac(self, key: bytes, lay: SecOCLayout, h: _Held, fv: int) -> int:
@@ -183,14 +190,14 @@ class SecOCReceiver:
         t, key_id, mac = fields["FRESHNESS"], fields["KEY_ID"], fields["MAC"]
         key = self.keys.accepted(self.wall_clock()).get(key_id)
         if key is None:
-            self._reject("wrong_key")
+            self._reject("wrong_key", lay.auth_frame_id, now_s)
             return None
         held = self._held[lay.name]
         limit = lay.pair_timeout_s + 1e-9
         cands = [h for h in reversed(held)
                  if h.ts is None or ts is None or 0.0 <= ts - h.ts <= limit]
         if not cands:
-            self._reject("unpaired")
+            self._reject("unpaired", lay.auth_frame_id, now_s)
             return None
         last = self.fvm.rx_last(lay.name)
         mod = 1 << lay.freshness_tx_bits
@@ -201,7 +208,8 @@ class SecOCReceiver:
                     continue
                 held.remove(h)
                 if last is not None and fv <= last:
-                    self._reject("replayed" if fv in self._accepted_set[lay.name] else "stale")
+                    self._reject("replayed" if fv in self._accepted_set[lay.name] else "stale",
+                                 lay.auth_frame_id, now_s)
                     return None
                 self._accept(lay, fv)
                 self.counts["synced"] += 1
@@ -217,7 +225,7 @@ class SecOCReceiver:
         kind, matched = self._classify(lay, key, cands, t, mac, last)
         if matched is not None:  # identified (a genuine frame, old): it is not waiting for more
             held.remove(matched)
-        self._reject(kind)
+        self._reject(kind, lay.auth_frame_id, now_s)
         return None
 
     def _accept(self, lay: SecOCLayout, fv: int) -> None:
@@ -235,7 +243,10 @@ class SecOCReceiver:
         if not data:
             return "forged", None
         if last is None:
-            return "unsynced", None
+            # before the first sync the frame cannot be verified, but its authenticator came:
+            # it is consumed with it (the newest held one, as a sender sends), not left to
+            # expire as "unpaired" as well
+            return "unsynced", data[0]
         mod = 1 << lay.freshness_tx_bits
         fv_next = reconstruct(t, lay.freshness_tx_bits, last)
         past = fv_next - mod  # the latest value at or below the last accepted with these bits

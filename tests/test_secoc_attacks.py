@@ -319,6 +319,34 @@ def test_nothing_is_used_before_the_sync_frame():
     assert rx.counts["synced"] == 2
 
 
+def test_an_unsynced_frame_is_consumed_with_its_authenticator_not_also_counted_unpaired():
+    gen = Genuine()
+    gen.cycle(0.0)
+    rx = EcuSecOC(DB, RING, wall_clock=lambda: 0.0)
+    rx(CYCLE_S, gen.cycle(CYCLE_S))
+    rx(1.0, [])  # long after the pair timeout: nothing is left held
+    assert rx.counts["unsynced"] == 2 and rx.counts["unpaired"] == 0
+
+
+def test_on_reject_names_the_frame_each_rejection_is_about_and_when_it_came():
+    from dbc.secoc_link import SecOCReceiver
+    gen, seen = Genuine(), []
+    rx = SecOCReceiver(DB, RING, FreshnessManager(), ECU_PROTECTED, wall_clock=lambda: 0.0,
+                       on_reject=lambda kind, fid, t: seen.append((kind, fid, t)))
+    assert len(rx.receive(0.0, gen.cycle(0.0))) == 2 and seen == []
+    frames = gen.cycle(CYCLE_S, "FULL", 9.0)
+    req_auth = LAY["VCAS_BRAKE_REQUEST"].auth_frame_id
+    forged = [f._replace(data=f.data[:2] + bytes(6)) if f.can_id == req_auth else f
+              for f in frames]
+    rx.receive(CYCLE_S, forged)  # the request's MAC is wrong: the authenticator is the culprit
+    assert seen == [("forged", req_auth, CYCLE_S)]
+    rx.receive(CYCLE_S + 0.5, [])  # the request it held expires unpaired, timed when it came
+    assert seen[1:] == [("unpaired", REQ.frame_id, CYCLE_S)]
+    rx.receive(0.6, [Frame(REQ.frame_id, bytes(3))])
+    assert seen[2:] == [("malformed", REQ.frame_id, 0.6)]
+    assert rx.counts["forged"] == rx.counts["unpaired"] == rx.counts["malformed"] == 1
+
+
 def test_gap_beyond_the_acceptance_window_needs_the_next_sync():
     gen, rx, t = linked()
     for _ in range(LAY["VCAS_BRAKE_REQUEST"].acceptance_window + 1):

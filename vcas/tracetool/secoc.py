@@ -21,7 +21,6 @@ run has none. Needs ``dbc.secoc`` (the cryptography package) only when ``--key``
 from __future__ import annotations
 
 import time
-from collections import deque
 
 import can
 
@@ -47,53 +46,13 @@ class SecOCTraceError(Exception):
     """A key file that cannot be used (one line)."""
 
 
-def _receiver_class():
-    from dbc.secoc_link import SecOCReceiver
-
-    class _Audit(SecOCReceiver):
-        """The receiver, noting the frame each rejection belongs to."""
-
-        def __init__(self, *a, **kw) -> None:
-            super().__init__(*a, **kw)
-            self.failures: list[tuple[str, float, int]] = []
-            self.ctx: tuple[float, int] = (0.0, 0)
-            self._expiring: deque = deque()
-
-        def _reject(self, kind: str) -> None:
-            super()._reject(kind)
-            ts, fid = self._expiring.popleft() if self._expiring else self.ctx
-            self.failures.append((kind, ts, fid))
-
-        def _classify(self, lay, key, cands, t, mac, last):
-            kind, matched = super()._classify(lay, key, cands, t, mac, last)
-            if kind == "unsynced" and matched is None:
-                # before the first sync: the data frame is unverifiable, not missing its
-                # authenticator; it is consumed with it (the newest held one, as a sender sends)
-                data = [h for h in cands if not h.sync]
-                matched = data[0] if data else None
-            return kind, matched
-
-        def _expire(self, now_s: float) -> None:
-            for name, held in self._held.items():
-                lay = self.layouts[name]
-                limit = lay.pair_timeout_s + 1e-9
-                for h in held:
-                    if now_s - h.seen_s <= limit:
-                        break
-                    self._expiring.append(
-                        (h.seen_s, lay.sync_frame_id if h.sync else lay.frame_id))
-            super()._expire(now_s)
-            self._expiring.clear()
-
-    return _Audit
-
-
 class SecOCVerifier:
     """Feed every frame of a trace (:meth:`feed`, reader tuples), then :meth:`result`."""
 
     def __init__(self, dbcs, key_file) -> None:
         from dbc.freshness import FreshnessManager
         from dbc.secoc import KeyFileError, load_key_file, secoc_layouts
+        from dbc.secoc_link import SecOCReceiver
 
         try:
             ring = load_key_file(key_file)
@@ -118,8 +77,10 @@ class SecOCVerifier:
         names.update({lay.sync_frame_id: f"{n}_SYNC" for n, lay in lays.items()})
         self.names = names
         self._t = 0.0
-        self.rx = _receiver_class()(db, ring, FreshnessManager(), list(lays),
-                                    wall_clock=self._wall)
+        #: (kind, t_s, can_id) of every frame the receiver did not use, in trace order
+        self.failures: list[tuple[str, float, int]] = []
+        self.rx = SecOCReceiver(db, ring, FreshnessManager(), list(lays), wall_clock=self._wall,
+                                on_reject=lambda kind, fid, t: self.failures.append((kind, t, fid)))
         self.frames = 0
         self.last_t = 0.0
 
@@ -136,7 +97,6 @@ class SecOCVerifier:
         t = float(ts) if ts is not None else self.last_t
         self.last_t = max(self.last_t, t)
         self._t = t
-        self.rx.ctx = (t, aid)
         self.rx.receive(t, [can.Message(arbitration_id=aid, data=bytes(data),
                                         is_extended_id=False, is_remote_frame=bool(rtr),
                                         timestamp=ts or 0.0)])
@@ -144,10 +104,9 @@ class SecOCVerifier:
     def result(self) -> dict:
         """The ``secoc`` section of the inspect report."""
         rx = self.rx
-        rx.ctx = (self.last_t, 0)
         rx.receive(self.last_t + 1.0, [])  # still held at the end: never got an authenticator
         counts = dict(rx.counts)
-        failures = self._merged([(k, ts, fid) for k, ts, fid in rx.failures
+        failures = self._merged([(k, ts, fid) for k, ts, fid in self.failures
                                  if k in FAILURE_KINDS])
         listed = [{"id_hex": f"0x{fid:03X}", "name": self.names.get(fid, "?"),
                    "t_s": round(ts, 6), "kind": k, "why": WHY[k]}

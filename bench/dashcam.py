@@ -45,11 +45,10 @@ IOU_MATCH = 0.5
 
 
 def iou(a, b) -> float:
-    x1, y1 = max(a[0], b[0]), max(a[1], b[1])
-    x2, y2 = min(a[2], b[2]), min(a[3], b[3])
-    inter = max(0.0, x2 - x1) * max(0.0, y2 - y1)
-    ua = (a[2] - a[0]) * (a[3] - a[1]) + (b[2] - b[0]) * (b[3] - b[1]) - inter
-    return inter / ua if ua > 0 else 0.0
+    """IoU of two x1, y1, x2, y2 boxes, by the tracker's own :func:`vcas.track_kalman.iou_matrix`."""
+    from vcas.track_kalman import iou_matrix
+
+    return float(iou_matrix(np.asarray(a, dtype=float), np.asarray(b, dtype=float))[0, 0])
 
 
 def truth(frame: int, size_wh: tuple[int, int], n_frames: int = CLIP_FRAMES) -> dict:

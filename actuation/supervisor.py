@@ -32,37 +32,43 @@ Reactions (see README "Actuation" for the table):
 * **Shutdown** on exit, SIGTERM (:func:`install_signal_handlers`) or any exception in
   ``update``/``tick`` or in a ``with`` block: PWM closed at 0 %, one last NONE request
   (reason SHUTDOWN), requester stopped, the bus shut down when the supervisor owns it.
+
+Modules (every name is importable from here, as before the split):
+
+* :mod:`actuation.supervisor` (this one): :class:`SupervisorConfig` (``[supervisor]``) and
+  :class:`Supervisor`: construction, lifecycle and shutdown, ``update`` / ``tick`` and the step
+  that drives the PWM pin and the CAN requester, the real-time tick loop;
+* :mod:`actuation.supervisor_health`: the fault detectors (watchdog, CAN path flags,
+  plausibility, foreign sender, cameras) and the heartbeat they make;
+* :mod:`actuation.supervisor_status`: :class:`SupervisorStatus`, :class:`SupervisorStopped`;
+* :mod:`actuation.supervisor_run`: SIGTERM handling, :func:`run_supervised`, :func:`supervised`;
+* :mod:`actuation.can_link`: CAN interface state (:func:`can_link`, :func:`check_can_link`).
 """
 from __future__ import annotations
 
 import collections
-import contextlib
 import dataclasses
-import json
 import logging
 import math
 import os
-import signal
-import subprocess
 import threading
 import time
 from dataclasses import dataclass
-from pathlib import Path
-from typing import Callable, Iterator, Mapping, Sequence
+from typing import Callable
 
 import can
 
+from actuation.can_link import CanLink, CanLinkError, can_link, check_can_link  # noqa: F401 - re-export
 from actuation.can_requester import BrakeRequester, EcuFeedback, HeartbeatState
 from actuation.command import BrakeCommand, BrakeReason, RequestMode
 from actuation.plausibility import PlausibilityConfig, PlausibilityMonitor
 from actuation.policy import BrakePolicy
 from actuation.pwm import PwmOutput, make_pwm
+from actuation.supervisor_health import CAMERA_POSITIONS, REQUEST_INTEGRITY_REJECTS, _HealthMonitor
+from actuation.supervisor_run import Terminated, install_signal_handlers, run_supervised, supervised  # noqa: F401
+from actuation.supervisor_status import SupervisorStatus, SupervisorStopped
 from vcas.config import check_range
-from vcas.errors import UserError
 from vcas.types import RiskAssessment
-
-#: heartbeat camera positions (CAM_LEFT_OK, CAM_CENTER_OK, CAM_RIGHT_OK), in rig order
-CAMERA_POSITIONS = ("left", "center", "right")
 
 __all__ = [
     "CAMERA_POSITIONS",
@@ -133,108 +139,6 @@ class SupervisorConfig:
                                   self.plausibility_fall_mps3)
 
 
-#: BRAKE_ECU_STATUS.REJECT_REASON values that mean our request frames arrive damaged
-REQUEST_INTEGRITY_REJECTS = frozenset({"CRC", "COUNTER", "DLC"})
-
-
-@dataclass(frozen=True, slots=True)
-class SupervisorStatus:
-    """A snapshot of what the supervisor drives and why."""
-
-    command: BrakeCommand  # what both outputs were last told (CAN may get NONE, see can_command)
-    pwm_duty_pct: float
-    can_degraded: bool
-    perception_stale: bool
-    driver_override: bool
-    ecu_feedback: EcuFeedback | None
-    fault_code: str  # FAULT_CODE name of the heartbeat
-    system_state: str = "INIT"  # SYSTEM_STATE name of the heartbeat
-    ecu_lost: bool = False
-    perception_rate_hz: float = 0.0
-    cameras_ok: tuple[bool, bool, bool] = (True, True, True)
-    can_command: BrakeCommand | None = None  # what the CAN requester was last given
-    policy_problem: str | None = None  # why the policy released (stale, invalid, ...)
-    timestamp_s: float = 0.0
-    ecu_implausible: str | None = None  # why the ECU's report did not follow the request
-    foreign_request: dict | None = None  # request-id frames another node sent (requester)
-
-
-class SupervisorStopped(RuntimeError):
-    """update() after shutdown: the outputs are released and stay so."""
-
-
-class Terminated(SystemExit):
-    """Raised in the main thread by the SIGTERM handler: unwinds ``with`` blocks, exits 0."""
-
-    def __init__(self, signum: int) -> None:
-        super().__init__(0)
-        self.signum = signum
-
-
-class CanLinkError(UserError):
-    exit_code = 1
-
-
-# -- CAN link state (also used by `vcas doctor`) ---------------------------------------------
-@dataclass(frozen=True, slots=True)
-class CanLink:
-    channel: str
-    exists: bool
-    up: bool = False
-    operstate: str = ""
-    kind: str = ""  # "can", "vcan", ... from `ip -details -json link show`
-    bitrate_bps: int | None = None
-    can_state: str = ""  # ERROR-ACTIVE, BUS-OFF, ...
-
-
-def can_link(channel: str, sysfs_net: str | os.PathLike = "/sys/class/net",
-             ip_cmd: str | None = "ip") -> CanLink:
-    """State of network interface ``channel`` from sysfs (up flag, operstate) and, when ``ip_cmd``
-    is given, its kind and bitrate from ``ip -details -json link show``. Never raises."""
-    base = Path(sysfs_net) / channel
-    if not base.exists():
-        return CanLink(channel, False)
-    try:
-        flags = int((base / "flags").read_text().strip(), 16)
-    except (OSError, ValueError):
-        flags = 0
-    try:
-        operstate = (base / "operstate").read_text().strip()
-    except OSError:
-        operstate = ""
-    kind, bitrate, state = "", None, ""
-    if ip_cmd:
-        try:
-            out = subprocess.run([ip_cmd, "-details", "-json", "link", "show", channel],
-                                 capture_output=True, text=True, timeout=2.0, check=False).stdout
-            info = (json.loads(out or "[]") or [{}])[0].get("linkinfo", {})
-            kind = str(info.get("info_kind", ""))
-            data = info.get("info_data", {}) or {}
-            bitrate = (data.get("bittiming") or {}).get("bitrate")
-            state = str(data.get("state", ""))
-        except (OSError, ValueError, subprocess.SubprocessError, IndexError, AttributeError):
-            pass
-    # IFF_UP (0x1) is what `ip link set up` sets; vcan reports operstate "unknown" when up.
-    up = bool(flags & 0x1) and operstate != "down"
-    return CanLink(channel, True, up, operstate, kind, int(bitrate) if bitrate else None, state)
-
-
-def check_can_link(interface: str | None, channel: str | None,
-                   sysfs_net: str | os.PathLike = "/sys/class/net") -> None:
-    """For socketcan: raise :class:`CanLinkError` (one line with the fix) if ``channel`` is missing
-    or down. Other interfaces are not checked here (python-can reports them on open)."""
-    interface = interface or os.environ.get("CAN_INTERFACE")
-    channel = channel or os.environ.get("CAN_CHANNEL")
-    if interface != "socketcan" or not channel:
-        return
-    link = can_link(channel, sysfs_net, ip_cmd=None)
-    vcan = channel.startswith("vcan")
-    fix = f"sudo deploy/setup-can.sh {'--vcan ' + channel if vcan else channel}"
-    if not link.exists:
-        raise CanLinkError(f"CAN channel '{channel}' does not exist -> fix: {fix}")
-    if not link.up:
-        raise CanLinkError(f"CAN channel '{channel}' is down -> fix: {fix}")
-
 
 # -- the supervisor --------------------------------------------------------------------------
 def _same_command(a: BrakeCommand | None, b: BrakeCommand) -> bool:
@@ -243,7 +147,7 @@ def _same_command(a: BrakeCommand | None, b: BrakeCommand) -> bool:
                                             b.confidence, b.ttc_s, b.reason)
 
 
-class Supervisor:
+class Supervisor(_HealthMonitor):
     """Wires :class:`BrakePolicy` to a :class:`PwmOutput` and a :class:`BrakeRequester`.
 
     ``requester`` may be None (PWM only). ``owned_bus``: a bus this supervisor shuts down at
@@ -417,33 +321,6 @@ class Supervisor:
         self.shutdown(f"{type(exc).__name__}: {exc}")
 
     # -- inputs ------------------------------------------------------------------------------
-    def set_camera_health(self, cameras_ok: Sequence[bool] | Mapping[str, bool]) -> None:
-        """Which cameras deliver fresh frames.
-
-        A sequence is the full rig in order left, center, right; missing entries count as lost.
-        A mapping ``{"center": True}`` names the positions that have a camera: the others are
-        not fitted, so they are reported 0 (CAM_*_OK) but do not make the system DEGRADED, as
-        a one- or two-camera rig is a supported set-up."""
-        if isinstance(cameras_ok, Mapping):
-            unknown = set(cameras_ok) - set(CAMERA_POSITIONS)
-            if unknown:
-                raise ValueError(f"camera positions are {', '.join(CAMERA_POSITIONS)}, got "
-                                 f"{', '.join(sorted(map(str, unknown)))}")
-            fitted = tuple(pos in cameras_ok for pos in CAMERA_POSITIONS)
-            flags = [bool(cameras_ok.get(pos, False)) for pos in CAMERA_POSITIONS]
-        else:
-            flags = [bool(c) for c in cameras_ok]
-            if len(flags) > 3:
-                raise ValueError(f"at most 3 cameras (left, center, right), got {len(flags)}")
-            flags += [False] * (3 - len(flags))
-            fitted = (True, True, True)
-        with self._lock:
-            self._cameras_ok = (flags[0], flags[1], flags[2])
-            self._cameras_fitted = fitted  # type: ignore[assignment]
-
-    def _cameras_lost(self) -> bool:
-        return any(f and not ok for ok, f in zip(self._cameras_ok, self._cameras_fitted))
-
     def ego_speed_mps(self, now_s: float | None = None) -> float | None:
         """The ego's speed (m/s) the vehicle reports on the bus (VEHICLE_DYNAMICS, via the
         requester), None without a requester or a fresh usable frame. For perception's risk
@@ -489,140 +366,13 @@ class Supervisor:
     def status(self) -> SupervisorStatus:
         return self._status
 
-    # -- the step --------------------------------------------------------------------------
+    # -- the step (fault detectors and heartbeat: actuation.supervisor_health) ---------------
     def _now(self, now_s: float | None) -> float:
         if now_s is None:
             return float(self._clock())
         if isinstance(now_s, bool) or not isinstance(now_s, (int, float)) or not math.isfinite(now_s):
             raise ValueError(f"now_s must be a finite number, got {now_s!r}")
         return float(now_s)
-
-    def _perception_stale(self, now: float) -> bool:
-        if self._last_fresh_s is None:
-            return True
-        return now - self._last_fresh_s > self.config.watchdog_timeout_s
-
-    def _in_init(self, now: float) -> bool:
-        return (self._last_fresh_s is None and self._start_s is not None
-                and now - self._start_s <= self.config.startup_timeout_s)
-
-    def _rate_hz(self, now: float) -> float:
-        window = self.config.rate_window_s
-        while self._arrivals and self._arrivals[0] < now - window:
-            self._arrivals.popleft()
-        if len(self._arrivals) < 2 or self._arrivals[-1] <= self._arrivals[0]:
-            return 0.0
-        return (len(self._arrivals) - 1) / (self._arrivals[-1] - self._arrivals[0])
-
-    def _can_bad(self) -> bool:
-        """A requester call raised, or the requester could not send its frames lately (it
-        counts send errors itself instead of raising: see BrakeRequester.send_failing)."""
-        return self._can_error or bool(getattr(self.requester, "send_failing", False))
-
-    def _can_flags(self) -> tuple[bool, bool, bool, bool]:
-        """(can_degraded, ecu_lost, ecu_fault, ecu_timeout) from the latest feedback."""
-        if self.requester is None:
-            return True, False, False, False
-        fb = self._feedback
-        if fb is None:
-            return self._can_bad(), False, False, False
-        lost = fb.lost
-        fault = not lost and fb.state == "FAULT"
-        timeout = not lost and fb.state == "TIMEOUT"  # the ECU is not receiving our requests
-        # the ECU hears us but keeps refusing our frames as damaged: the request path is broken
-        # even though the ECU itself is fine (a single reject, e.g. the first frame, is normal)
-        mangled = (self._rejected_since is not None
-                   and self._last_now - self._rejected_since >= self.config.reject_persist_s)
-        degraded = lost or fault or timeout or mangled or self._can_bad() or bool(self._implausible)
-        return degraded, lost, fault, timeout or mangled
-
-    def _fault_code(self, now: float) -> str:
-        if self._latched_fault:
-            return self._latched_fault
-        degraded, lost, fault, timeout = self._can_flags()
-        fb = self._feedback
-        if self._perception_stale(now) and not self._in_init(now):
-            return "PERCEPTION_STALE"
-        if self._implausible:
-            return "ECU_IMPLAUSIBLE"
-        if fault:
-            return "ECU_FAULT"
-        if lost:
-            return "ECU_LOST"
-        if self._foreign_now(now):
-            return "FOREIGN_SENDER"
-        if timeout or self._can_bad() or (fb is not None and fb.e2e_status in
-                                          ("ERROR", "WRONGSEQUENCE", "REPEATED")):
-            return "E2E_ERROR"
-        if self._cameras_lost():
-            return "CAMERA_LOST"
-        if fb is not None and not fb.lost and fb.state == "OVERRIDE":
-            return "DRIVER_OVERRIDE"
-        return "NONE"
-
-    def _system_state(self, now: float) -> str:
-        if self._shut:
-            return "SHUTDOWN"
-        if self._latched_fault or (self._perception_stale(now) and not self._in_init(now)):
-            return "FAULT"
-        if self._in_init(now):
-            return "INIT"
-        degraded = self._can_flags()[0]
-        if degraded or self._cameras_lost():
-            return "DEGRADED"
-        return "OK"
-
-    def _heartbeat(self, now: float, system_state: str | None = None) -> HeartbeatState:
-        degraded, lost, _, _ = self._can_flags()
-        return HeartbeatState(
-            system_state=system_state or self._system_state(now),
-            cameras_ok=self._cameras_ok,
-            perception_rate_hz=self._rate_hz(now),
-            fault_code=self._fault_code(now),
-            perception_stale=self._perception_stale(now),
-            ecu_lost=lost,
-            can_degraded=degraded,
-            pwm_active=self.pwm.duty_pct > 0.0,
-            ecu_implausible=bool(self._implausible),
-            foreign_request=self._foreign_now(now),
-        )
-
-    def _foreign_now(self, now: float) -> bool:
-        """Foreign frames on the request id lately: seen by the requester or by the ECU."""
-        fb = self._feedback
-        if fb is not None and not fb.lost and fb.foreign_sender:
-            return True
-        rep = self._foreign
-        return rep is not None and now - rep["last_s"] <= self.config.foreign_hold_s
-
-    def _watch_foreign(self, now: float) -> None:
-        rep = getattr(self.requester, "foreign_requests", None)
-        if not isinstance(rep, dict):
-            return
-        self._foreign = rep
-        active = now - rep["last_s"] <= self.config.foreign_hold_s
-        if active and not self._foreign_logged:
-            log.error("foreign node on VCAS_BRAKE_REQUEST: %d frame(s) V-CAS did not send since "
-                      "t=%.3f s (latest counter %s, mode %s)", rep["frames"], rep["first_s"],
-                      rep["counter"], rep["mode"])
-            self._foreign_logged = True
-        elif not active and self._foreign_logged:
-            log.warning("foreign node on VCAS_BRAKE_REQUEST silent since t=%.3f s (%d frames "
-                        "in all)", rep["last_s"], rep["frames"])
-            self._foreign_logged = False
-
-    def _check_plausibility(self, now: float) -> None:
-        """Latch ECU_IMPLAUSIBLE when a fresh ECU status does not follow our request."""
-        fb = self._feedback
-        if self._implausible or fb is None or fb.lost or fb.timestamp_s is None \
-                or fb.timestamp_s == self._checked_fb_s:
-            return
-        self._checked_fb_s = fb.timestamp_s
-        why = self._plausibility.check(fb.timestamp_s, fb.state, fb.commanded_decel_mps2,
-                                       fb.request_accepted, fb.reject_reason)
-        if why is not None:
-            self._implausible = why
-            log.error("brake ECU implausible: %s -> CAN path released, PWM path only", why)
 
     def _drive_pwm(self, duty_pct: float) -> None:
         if self._pwm_driven and duty_pct == self.pwm.duty_pct:
@@ -738,54 +488,3 @@ class Supervisor:
             self._ticker.start()
             return self._ticker
 
-
-def install_signal_handlers(supervisor: Supervisor | None = None,
-                            signals: Sequence[int] = (signal.SIGTERM,)) -> Callable[[], None]:
-    """Make SIGTERM raise :class:`Terminated` (a ``SystemExit(0)``) in the main thread, so every
-    ``with supervisor:`` block unwinds and shuts the outputs down. A second signal, or one that
-    arrives while ``supervisor`` is already shutting down, is ignored so it cannot cut the
-    shutdown short. Returns a function that restores the previous handlers."""
-    fired = threading.Event()
-
-    def handler(signum, frame) -> None:
-        if fired.is_set() or (supervisor is not None and supervisor.shutting_down):
-            return
-        fired.set()
-        raise Terminated(signum)
-
-    previous = {s: signal.signal(s, handler) for s in signals}
-
-    def restore() -> None:
-        for s, h in previous.items():
-            signal.signal(s, h)
-
-    return restore
-
-
-@contextlib.contextmanager
-def run_supervised(app_config, *, bus: can.BusABC | None = None,
-                   clock: Callable[[], float] = time.monotonic, handle_sigterm: bool = True,
-                   ticker: bool = True, **kwargs) -> Iterator[Supervisor]:
-    """``with run_supervised(cfg) as sup: ... sup.update(risk) ...``: a supervisor from the
-    config (owning the bus it opens), its tick loop in a thread, SIGTERM handled, and the safe
-    shutdown on leaving the block for any reason."""
-    sup = Supervisor.from_config(app_config, bus=bus, clock=clock, **kwargs)
-    with supervised(sup, handle_sigterm=handle_sigterm, ticker=ticker):
-        yield sup
-
-
-@contextlib.contextmanager
-def supervised(sup: Supervisor, *, handle_sigterm: bool = True,
-               ticker: bool = True) -> Iterator[Supervisor]:
-    """``with supervised(sup): ...``: an already built supervisor (PWM only, say) run the way
-    :func:`run_supervised` runs one: SIGTERM handled (in the main thread), its tick loop in a
-    thread, the safe shutdown on leaving the block for any reason."""
-    in_main = threading.current_thread() is threading.main_thread()
-    restore = install_signal_handlers(sup) if handle_sigterm and in_main else (lambda: None)
-    try:
-        with sup:
-            if ticker:
-                sup.start_ticker()
-            yield sup
-    finally:
-        restore()

@@ -41,6 +41,8 @@ class _CyclicFrame:
         self.name = message.name
         self.period_s = period_s
         self.lock = threading.Lock()
+        self._payload = b""
+        self._protected: dict[int, bytes] = {}  # counter -> protect(payload, counter), see next_data
         self.payload = payload  # signals encoded, CRC/COUNTER not yet applied
         self.counter = 0  # counter of the next frame
         self.sent = 0
@@ -80,10 +82,28 @@ class _CyclicFrame:
             time.sleep(-late)
         self.next_due_s = due + self.period_s
 
+    @property
+    def payload(self) -> bytes:
+        """The signals encoded, CRC/COUNTER not yet applied. Set it holding ``self.lock``."""
+        return self._payload
+
+    @payload.setter
+    def payload(self, value: bytes) -> None:
+        if value != self._payload:
+            self._payload = value
+            self._protected = {}
+
     def next_data(self) -> bytes:
-        """Protect the current payload with the next counter. Caller holds ``self.lock``."""
-        data = protect(self.message, self.payload, self.counter)
-        self.counter = (self.counter + 1) % COUNTER_MODULO
+        """Protect the current payload with the next counter. Caller holds ``self.lock``.
+
+        The protected frame depends only on (payload, counter), and the counter runs through 16
+        values: while the payload stays the same (the command or heartbeat did not change), each
+        of the 16 is computed once and reused, so a steady request costs no CRC per frame."""
+        counter = self.counter
+        data = self._protected.get(counter)
+        if data is None:
+            data = self._protected[counter] = protect(self.message, self._payload, counter)
+        self.counter = (counter + 1) % COUNTER_MODULO
         return data
 
     def make(self, now_s: float | None) -> can.Message:

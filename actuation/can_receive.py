@@ -33,6 +33,22 @@ from dbc.e2e import E2EReceiver, data_id_list
 # one logger for the whole CAN path, named as before the split (log filters rely on it)
 log = logging.getLogger("actuation.can_requester")
 
+_DECODED_MAX = 64  # payloads remembered per message (a steady ECU repeats 16: one per COUNTER)
+
+
+def _decoded(cache: dict, data: bytes, decode):
+    """``decode()`` of payload ``data``, remembered: decoding depends on the bytes alone, and a
+    steady sender repeats the same 16 payloads (one per E2E counter). The E2E check still runs
+    on every frame; only what cantools makes of an accepted payload is reused. The result is
+    shared: read it, do not change it. A payload that does not decode raises every time."""
+    value = cache.get(data)
+    if value is None:
+        value = decode()
+        if len(cache) >= _DECODED_MAX:
+            cache.clear()
+        cache[data] = value
+    return value
+
 
 class _EcuMonitor:
     """Mixin of :class:`actuation.can_requester.BrakeRequester`: the receive side. See the
@@ -63,6 +79,9 @@ class _EcuMonitor:
         self._ego: tuple[float, float] | None = None  # (speed m/s, arrival) of the last usable frame
         self._fb = EcuFeedback()
         self._last_usable_s: float | None = None
+        # payload -> decoded signals (status) / EGO_SPEED in km/h (dynamics), see _decoded
+        self._status_decoded: dict[bytes, dict] = {}
+        self._dyn_decoded: dict[bytes, float] = {}
 
     # -- receive side ----------------------------------------------------------------------
     def on_message_received(self, msg: can.Message) -> None:
@@ -106,7 +125,7 @@ class _EcuMonitor:
                 self._fb = self._snapshot(status.name, now)
                 return
             try:
-                d = decode_status(self.db, data)
+                d = _decoded(self._status_decoded, data, lambda: decode_status(self.db, data))
             except Exception:  # noqa: BLE001 - a CRC-valid frame cantools cannot decode
                 self._fb = self._snapshot(status.name, now)
                 return
@@ -138,7 +157,8 @@ class _EcuMonitor:
                 self._ego = None
                 return
             try:
-                v_kmh = float(self._dyn_msg.decode(data, decode_choices=False)["EGO_SPEED"])
+                v_kmh = _decoded(self._dyn_decoded, data, lambda: float(
+                    self._dyn_msg.decode(data, decode_choices=False)["EGO_SPEED"]))
             except Exception:  # noqa: BLE001 - a CRC-valid frame cantools cannot decode
                 self._ego = None
                 return

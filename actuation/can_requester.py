@@ -364,7 +364,8 @@ class BrakeRequester(_CyclicSender, _EcuMonitor, can.Listener):
 
     def _set_heartbeat(self, hb: HeartbeatState) -> None:
         # FCW_ACTIVE follows the command in force, the rest is the caller's
-        hb = replace(hb, fcw_active=self._command.warning)
+        if hb.fcw_active != self._command.warning:
+            hb = replace(hb, fcw_active=self._command.warning)
         payload = _encode_plain(self.db, HEARTBEAT, heartbeat_signals(self.db, hb))
         with self._hb.lock:
             self._heartbeat = hb

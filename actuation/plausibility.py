@@ -61,12 +61,15 @@ class PlausibilityMonitor:
 
     def _window(self, now_s: float, span_s: float) -> list[tuple[float, float, RequestMode, float]]:
         """(start, end, mode, target) of the requests in force during [now - span, now]."""
+        lo = now_s - span_s
         out = []
-        hist = list(self._hist)
-        for i, (t0, mode, target) in enumerate(hist):
-            t1 = hist[i + 1][0] if i + 1 < len(hist) else now_s
-            if t1 >= now_s - span_s:
-                out.append((t0, t1, mode, target))
+        prev = None  # each request ends where the next one starts, the last one now
+        for entry in self._hist:
+            if prev is not None and entry[0] >= lo:
+                out.append((prev[0], entry[0], prev[1], prev[2]))
+            prev = entry
+        if prev is not None and now_s >= lo:
+            out.append((prev[0], now_s, prev[1], prev[2]))
         return out
 
     def mismatch(self, now_s: float, state: str, commanded_mps2: float, accepted: bool,

@@ -444,10 +444,12 @@ class Supervisor(_HealthMonitor):
                     self._sent_hb = hb
             if tick and self._manual:
                 self._can_call(req.tick, now)
+        flags = self._can_flags()  # after the requester calls above, which may have failed
         self._status = SupervisorStatus(
             command=cmd, pwm_duty_pct=self.pwm.duty_pct, can_degraded=degraded,
             perception_stale=stale, driver_override=override, ecu_feedback=fb,
-            fault_code=self._fault_code(now), system_state=self._system_state(now), ecu_lost=lost,
+            fault_code=self._fault_code(now, flags), system_state=self._system_state(now, flags),
+            ecu_lost=lost,
             perception_rate_hz=self._rate_hz(now), cameras_ok=self._cameras_ok,
             can_command=can_cmd, policy_problem=self.policy.last_problem, timestamp_s=now,
             ecu_implausible=self._implausible, foreign_request=self._foreign)

@@ -40,6 +40,11 @@ class _HealthMonitor:
     """Mixin of :class:`actuation.supervisor.Supervisor`: watchdogs, CAN path flags, fault code,
     system state and heartbeat. See the module docstring."""
 
+    _cams_lost = False  # set_camera_health; until then every position is fitted and ok
+    # the last heartbeat _heartbeat built and the field values it was built from
+    _hb_fields: tuple | None = None
+    _hb_last: HeartbeatState | None = None
+
     def set_camera_health(self, cameras_ok: Sequence[bool] | Mapping[str, bool]) -> None:
         """Which cameras deliver fresh frames.
 
@@ -63,9 +68,11 @@ class _HealthMonitor:
         with self._lock:
             self._cameras_ok = (flags[0], flags[1], flags[2])
             self._cameras_fitted = fitted  # type: ignore[assignment]
+            self._cams_lost = any(f and not ok for ok, f in zip(self._cameras_ok, fitted))
 
     def _cameras_lost(self) -> bool:
-        return any(f and not ok for ok, f in zip(self._cameras_ok, self._cameras_fitted))
+        """A fitted camera delivers no fresh frames (worked out once per set_camera_health)."""
+        return self._cams_lost
 
     def _perception_stale(self, now: float) -> bool:
         if self._last_fresh_s is None:
@@ -106,10 +113,11 @@ class _HealthMonitor:
         degraded = lost or fault or timeout or mangled or self._can_bad() or bool(self._implausible)
         return degraded, lost, fault, timeout or mangled
 
-    def _fault_code(self, now: float) -> str:
+    def _fault_code(self, now: float, flags: tuple[bool, bool, bool, bool] | None = None) -> str:
+        """FAULT_CODE now; ``flags``: :meth:`_can_flags` already computed for this state."""
         if self._latched_fault:
             return self._latched_fault
-        degraded, lost, fault, timeout = self._can_flags()
+        degraded, lost, fault, timeout = flags if flags is not None else self._can_flags()
         fb = self._feedback
         if self._perception_stale(now) and not self._in_init(now):
             return "PERCEPTION_STALE"
@@ -130,32 +138,44 @@ class _HealthMonitor:
             return "DRIVER_OVERRIDE"
         return "NONE"
 
-    def _system_state(self, now: float) -> str:
+    def _system_state(self, now: float, flags: tuple[bool, bool, bool, bool] | None = None) -> str:
+        """SYSTEM_STATE now; ``flags``: :meth:`_can_flags` already computed for this state."""
         if self._shut:
             return "SHUTDOWN"
         if self._latched_fault or (self._perception_stale(now) and not self._in_init(now)):
             return "FAULT"
         if self._in_init(now):
             return "INIT"
-        degraded = self._can_flags()[0]
+        degraded = (flags if flags is not None else self._can_flags())[0]
         if degraded or self._cameras_lost():
             return "DEGRADED"
         return "OK"
 
     def _heartbeat(self, now: float, system_state: str | None = None) -> HeartbeatState:
-        degraded, lost, _, _ = self._can_flags()
-        return HeartbeatState(
-            system_state=system_state or self._system_state(now),
-            cameras_ok=self._cameras_ok,
-            perception_rate_hz=self._rate_hz(now),
-            fault_code=self._fault_code(now),
-            perception_stale=self._perception_stale(now),
+        """The heartbeat for the current state. The same (equal) object as last time while no
+        field changed: most ticks change nothing, and a HeartbeatState validates every field."""
+        flags = self._can_flags()
+        degraded, lost, _, _ = flags
+        fields = (system_state or self._system_state(now, flags), self._cameras_ok,
+                  self._rate_hz(now), self._fault_code(now, flags), self._perception_stale(now),
+                  lost, degraded, self.pwm.duty_pct > 0.0, bool(self._implausible),
+                  self._foreign_now(now))
+        if fields == self._hb_fields:
+            return self._hb_last
+        hb = HeartbeatState(
+            system_state=fields[0],
+            cameras_ok=fields[1],
+            perception_rate_hz=fields[2],
+            fault_code=fields[3],
+            perception_stale=fields[4],
             ecu_lost=lost,
             can_degraded=degraded,
-            pwm_active=self.pwm.duty_pct > 0.0,
-            ecu_implausible=bool(self._implausible),
-            foreign_request=self._foreign_now(now),
+            pwm_active=fields[7],
+            ecu_implausible=fields[8],
+            foreign_request=fields[9],
         )
+        self._hb_fields, self._hb_last = fields, hb
+        return hb
 
     def _foreign_now(self, now: float) -> bool:
         """Foreign frames on the request id lately: seen by the requester or by the ECU."""

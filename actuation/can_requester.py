@@ -391,9 +391,10 @@ class BrakeRequester(_CyclicSender, _EcuMonitor, can.Listener):
         out["skipped"] = {f.name: f.skipped for f in self._frames}
         out["status_e2e"] = e2e
         out["status_e2e_state"] = e2e_state
-        if self._request.secoc is not None:  # [can] secoc: the status frames' SecOC verdicts
+        if self._request.secoc is not None:  # [can] secoc: the verdicts on the frames the
+            # gateway verifies (BRAKE_ECU_STATUS and VEHICLE_DYNAMICS, one receiver)
             with self._secoc_rx_lock:
-                out["status_secoc"] = dict(self._request.secoc.rx.counts)
+                out["rx_secoc"] = dict(self._request.secoc.rx.counts)
         return out
 
     # -- helpers ---------------------------------------------------------------------------

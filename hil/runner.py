@@ -564,13 +564,14 @@ class _Bench:
 
     def secoc_report(self) -> dict:
         """SecOC's verdicts: the ECU's per kind (forged, replayed, ...), the gateway's on the
-        ECU status; ``enabled: false`` when the run had no SecOC."""
+        ECU status and the vehicle dynamics (``gateway_rx``); ``enabled: false`` when the run
+        had no SecOC."""
         if self.secoc is None:
             return {"enabled": False}
         ecu = self.ecu_secoc.counts
         return {"enabled": True, "key_file": str(self.secoc.key_file),
                 "ecu": ecu, "ecu_rejected": sum(ecu[k] for k in KINDS),
-                "gateway_status": self.requester.stats.get("status_secoc")}
+                "gateway_rx": self.requester.stats.get("rx_secoc")}
 
     def close(self) -> None:
         """Fail safe and flush, whatever happened: the gateway's final NONE, the trace closed,

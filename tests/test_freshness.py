@@ -131,3 +131,34 @@ def test_a_store_of_another_format_is_refused_naming_the_format(tmp_path):
     p.write_text(json.dumps({"format": "something else", "tx": {}, "rx": {}}))
     with pytest.raises(FreshnessError, match="format must be 'vcas-secoc-freshness 1'"):
         FreshnessManager(p)
+
+
+@pytest.mark.parametrize("kw", [{"tx_block": 1}, {"rx_block": 1}, {"tx_block": 0}])
+def test_a_block_below_two_values_is_refused(kw):
+    with pytest.raises(ValueError, match=r"^tx_block and rx_block must be >= 2$"):
+        FreshnessManager(**kw)
+
+
+def test_blocks_of_two_values_work():
+    fvm = FreshnessManager(tx_block=2, rx_block=2)
+    assert [fvm.next_tx(MSG, 100) for _ in range(5)] == [0, 1, 2, 3, 4]
+    for v in range(5):
+        fvm.accept_rx(MSG, v)
+    assert fvm.rx_last(MSG) == 4
+
+
+@pytest.mark.timeout(30)
+def test_a_range_smaller_than_one_block_is_reserved_exactly_once():
+    fvm = FreshnessManager(tx_block=10)
+    assert [fvm.next_tx(MSG, 3) for _ in range(4)] == [0, 1, 2, 3]
+    assert fvm.writes == 1 and fvm._tx_durable[MSG] == 4  # values < 4: the whole range
+
+
+def test_a_restarted_sender_starts_exactly_two_receiver_blocks_above_its_reservation(tmp_path):
+    p = tmp_path / "f.json"
+    p.write_text(json.dumps({"format": "vcas-secoc-freshness 1", "tx": {MSG: 1234}, "rx": {}}))
+    fvm = FreshnessManager(p, rx_block=100, fsync=False)
+    try:
+        assert fvm.next_tx(MSG, 2 ** 48 - 1) == 1234 + 2 * 100
+    finally:
+        fvm.close()

@@ -98,7 +98,7 @@ def test_secoc_bench_changes_nothing_the_car_does_and_authenticates_every_frame(
     genuine = sent["gateway"]["0x100"] + sent["vehicle"]["0x120"]
     assert genuine - 2 <= sec["ecu"]["accepted"] <= genuine
     assert sent["gateway"]["0x102"] > sent["gateway"]["0x100"]  # + the sync's authenticators
-    assert sec["gateway_status"]["accepted"] >= sent["ecu"]["0x101"] - 2
+    assert sec["gateway_rx"]["accepted"] >= sent["ecu"]["0x101"] - 2
 
 
 def test_secoc_bench_reruns_are_byte_identical(tmp_path):
@@ -183,6 +183,6 @@ def test_with_secoc_the_ego_speed_still_reaches_risk(tmp_path):
     off = _run(tmp_path, ("ccrb", []))
     on = _run(tmp_path, ("ccrb", []), secoc=True)
     assert on["gateway_stats"]["dynamics_rx"] == off["gateway_stats"]["dynamics_rx"] > 0
-    assert on["gateway_stats"]["status_secoc"]["accepted"] >= 2 * on["gateway_stats"]["dynamics_rx"] - 2
+    assert on["gateway_stats"]["rx_secoc"]["accepted"] >= 2 * on["gateway_stats"]["dynamics_rx"] - 2
     for k in ("outcome", "min_gap_m", "first_brake_ttc_s"):
         assert on.get(k) == off.get(k), k

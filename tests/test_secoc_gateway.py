@@ -77,7 +77,7 @@ def test_manual_requester_with_secoc_brakes_the_ecu(db, keys, tmp_path, virtual_
         # and the gateway trusts the ECU's authenticated status
         fb = req.poll(now_s=0.8)
         assert fb.state == "ACTIVE" and not fb.lost and fb.request_accepted
-        gw = req.stats["status_secoc"]
+        gw = req.stats["rx_secoc"]
         assert gw["accepted"] >= 70 and gw["synced"] == 1 and gw["forged"] == 0
         counts = node.rx_filter.counts
         assert counts["accepted"] >= 2 * 80 and counts["synced"] == 2
@@ -159,7 +159,7 @@ def test_gateway_ignores_forged_ecu_status(db, keys, virtual_bus_pair):
             req.tick(now_s=k * CYCLE_S)
         fb = req.poll(now_s=0.3)
         assert fb.lost and fb.state == "UNKNOWN"
-        assert req.stats["status_secoc"]["accepted"] == 0
-        assert req.stats["status_secoc"]["unsynced"] + req.stats["status_secoc"]["forged"] == 30
+        assert req.stats["rx_secoc"]["accepted"] == 0
+        assert req.stats["rx_secoc"]["unsynced"] + req.stats["rx_secoc"]["forged"] == 30
     finally:
         req.stop()

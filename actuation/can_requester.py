@@ -59,6 +59,7 @@ from cantools.database.namedsignalvalue import NamedSignalValue
 
 from actuation.bus import open_bus
 from actuation.command import BrakeCommand, BrakeReason, RequestMode
+from actuation.link_monitor import RoundTripMonitor
 from dbc import ContractError, load_database, validate_contract
 from dbc.e2e import COUNTER_MODULO, E2EConfig, E2EReceiver, E2EStatus, data_id_list, protect
 from vcas.config import check_range
@@ -93,7 +94,7 @@ SYSTEM_STATES = ("INIT", "OK", "DEGRADED", "FAULT", "SHUTDOWN")
 #: FAULT_CODE names of the DBC's VCAS_HEARTBEAT (checked against the DBC when encoding).
 FAULT_CODES = ("NONE", "PERCEPTION_STALE", "CAMERA_LOST", "ECU_LOST", "ECU_FAULT", "E2E_ERROR",
                "PWM_FAULT", "CONFIG", "DRIVER_OVERRIDE", "CRASH", "ECU_IMPLAUSIBLE",
-               "FOREIGN_SENDER")
+               "FOREIGN_SENDER", "LINK_LATENCY")
 
 _NOTIFIER_TIMEOUT_S = 0.05  # how often the Notifier thread re-checks for stop(); no effect on latency
 _MAX_DRAIN_PER_TICK = 1000  # manual mode: a flood cannot keep tick() from returning
@@ -107,7 +108,8 @@ _EPS_S = 1e-9  # simulated clocks summed from 1 ms steps are off by ~1e-16 s per
 #: Plausible ranges (s) of the [can] times. ecu_timeout_s: at least two 10 ms status cycles, at
 #: most 1 s (beyond it, a lost ECU goes unnoticed while the car covers metres).
 CAN_TIME_RANGES_S = {"request_period_s": (0.001, 1.0), "heartbeat_period_s": (0.001, 10.0),
-                     "ecu_timeout_s": (0.02, 1.0), "send_timeout_s": (0.0001, 0.1)}
+                     "ecu_timeout_s": (0.02, 1.0), "send_timeout_s": (0.0001, 0.1),
+                     "round_trip_max_s": (0.005, 0.15)}  # below the 160 ms counter wrap
 
 
 @dataclass(frozen=True, slots=True)
@@ -120,6 +122,7 @@ class CanConfig:
     request_period_s: float = 0.01  # VCAS_BRAKE_REQUEST cycle (DBC GenMsgCycleTime 10 ms)
     heartbeat_period_s: float = 0.1  # VCAS_HEARTBEAT cycle (DBC GenMsgCycleTime 100 ms)
     ecu_timeout_s: float = 0.1  # no usable BRAKE_ECU_STATUS for longer -> ECU lost (10 cycles)
+    round_trip_max_s: float = 0.03  # request -> its echo in BRAKE_ECU_STATUS (actuation.link_monitor)
     e2e_max_delta_counter: int = 2  # counter jump still accepted (2 = one lost frame tolerated)
     e2e_window_size: int = 8  # E2E state machine: statuses remembered
     e2e_max_errors_valid: int = 2  # more errors than this in the window -> INVALID
@@ -391,6 +394,7 @@ class _CyclicFrame:
         self.skipped = 0
         self.secoc = None  # actuation.secoc_tx.GatewaySecOC when [can] secoc = true
         self.secoc_after: list[can.Message] = []  # sent by _SendGate right after the frame
+        self.on_counter: Callable[[int], None] | None = None  # told each counter it assigns
 
     def pace(self, now: float) -> None:
         """Keep the cyclic thread on the DBC cycle time: no catch-up bursts.
@@ -416,6 +420,8 @@ class _CyclicFrame:
     def next_data(self) -> bytes:
         """Protect the current payload with the next counter. Caller holds ``self.lock``."""
         data = protect(self.message, self.payload, self.counter)
+        if self.on_counter is not None:
+            self.on_counter(self.counter)
         self.counter = (self.counter + 1) % COUNTER_MODULO
         return data
 
@@ -506,6 +512,9 @@ class BrakeRequester(can.Listener):
         self._hb = _CyclicFrame(hb, config.heartbeat_period_s,
                                 _encode_plain(db, HEARTBEAT, heartbeat_signals(db, self._heartbeat)))
         self._frames = (self._request, self._hb)
+        # round trip request -> echo in BRAKE_ECU_STATUS, on the clock that stamps receptions
+        self.link_monitor = RoundTripMonitor(config.round_trip_max_s)
+        self._request.on_counter = lambda c: self.link_monitor.sent(c, self._now(None))
         if config.secoc:  # SecOC authenticator frames in every request send path
             from actuation.secoc_tx import GatewaySecOC
 
@@ -845,6 +854,8 @@ class BrakeRequester(can.Listener):
                 dtc=str(d.get("DTC", "NONE")),
                 foreign_sender=d.get("FOREIGN_SENDER") in ("SEEN", 1),
             )
+            echo_valid = d.get("REQUEST_ECHO_VALID") in ("VALID", 1)
+            self.link_monitor.echo(int(d["REQUEST_COUNTER_ECHO"]) if echo_valid else None, now)
 
     def _on_dynamics(self, data: bytes, now: float) -> None:
         """VEHICLE_DYNAMICS: the ego speed of a frame the E2E receiver finds usable, else none."""

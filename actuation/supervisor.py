@@ -25,6 +25,9 @@ Reactions (see README "Actuation" for the table):
 * **ECU implausible** (:mod:`actuation.plausibility`): the ECU's ECU_STATE or COMMANDED_DECEL
   does not follow the request within ``plausibility_time_s`` -> fault ECU_IMPLAUSIBLE, latched
   until restart: heartbeat ECU_IMPLAUSIBLE, CAN sends NONE, PWM path only, logged once.
+* **Request path late** (:mod:`actuation.link_monitor`): the round trip request -> its echo in
+  BRAKE_ECU_STATUS above ``[can] round_trip_max_s`` for 3 status frames -> CAN path degraded,
+  FAULT_CODE LINK_LATENCY, PWM backup armed, logged; clears after 10 on-time status frames.
 * **Foreign node on the request id**: a VCAS_BRAKE_REQUEST frame this node did not send (a bus
   never hands a node its own frames) or the ECU's FOREIGN_SENDER flag -> heartbeat
   FOREIGN_REQUEST and FAULT_CODE FOREIGN_SENDER while it lasts (``foreign_hold_s``), logged at
@@ -533,8 +536,13 @@ class Supervisor:
         # even though the ECU itself is fine (a single reject, e.g. the first frame, is normal)
         mangled = (self._rejected_since is not None
                    and self._last_now - self._rejected_since >= self.config.reject_persist_s)
-        degraded = lost or fault or timeout or mangled or self._can_bad() or bool(self._implausible)
+        degraded = (lost or fault or timeout or mangled or self._can_bad() or bool(self._implausible)
+                    or self._link_late())
         return degraded, lost, fault, timeout or mangled
+
+    def _link_late(self) -> bool:
+        """The request path's round trip is late (actuation.link_monitor, debounced)."""
+        return bool(getattr(getattr(self.requester, "link_monitor", None), "late", False))
 
     def _fault_code(self, now: float) -> str:
         if self._latched_fault:
@@ -551,6 +559,8 @@ class Supervisor:
             return "ECU_LOST"
         if self._foreign_now(now):
             return "FOREIGN_SENDER"
+        if self._link_late():
+            return "LINK_LATENCY"
         if timeout or self._can_bad() or (fb is not None and fb.e2e_status in
                                           ("ERROR", "WRONGSEQUENCE", "REPEATED")):
             return "E2E_ERROR"

@@ -34,7 +34,9 @@ One step, in firmware order:
    spans the gap), and down at the request's own ``decel_fall_rate_max_mps3``, the ECU's
    ``fallback_ramp_down_mps3`` (timeout, fault, disarm) or at once (driver override).
 5. Hydraulics: dead time + first-order lag (:class:`HydraulicModel`).
-6. BRAKE_ECU_STATUS when due (every GenMsgCycleTime of ``now_s``), E2E protected.
+6. BRAKE_ECU_STATUS when due (every GenMsgCycleTime of ``now_s``), E2E protected. It echoes
+   the E2E COUNTER of the request in force (REQUEST_COUNTER_ECHO, REQUEST_ECHO_VALID), so the
+   gateway can time the round trip of its requests (:mod:`actuation.link_monitor`).
 
 State machine (ECU_STATE)::
 
@@ -205,6 +207,7 @@ class _Request(NamedTuple):
     mode: str
     target_decel_mps2: float
     t_us: int
+    counter: int  # its E2E COUNTER: BRAKE_ECU_STATUS.REQUEST_COUNTER_ECHO while it is in force
 
 
 class _Dynamics(NamedTuple):
@@ -339,6 +342,16 @@ class BrakeEcu:
         if self._state == "FAULT":
             return "SECOND_SENDER"
         return self._frame_reject or self._decision_reason
+
+    @property
+    def request_counter_echo(self) -> int | None:
+        """BRAKE_ECU_STATUS.REQUEST_COUNTER_ECHO: the E2E COUNTER of the request in force (the
+        last one that passed every message check, at most ``request_timeout_s`` old), None
+        (REQUEST_ECHO_VALID 0) without one: none since power-up, or it has timed out."""
+        req = self._req
+        if req is None or self._last_us - req.t_us > self._req_timeout_us:
+            return None
+        return req.counter
 
     @property
     def dtc(self) -> str:
@@ -481,7 +494,7 @@ class BrakeEcu:
             # the request in force had lapsed before this frame (a step after a gap sees both
             # at once): the brake it asks for rises from now, not from the lapsed request
             self._rise_from_us = now_us
-        self._req = _Request(mode, target, now_us)
+        self._req = _Request(mode, target, now_us, counter_of(data))
         self._frame_reject = None
         self._evaluate(now_us, new_request=True)
 
@@ -729,6 +742,9 @@ class BrakeEcu:
             "DTC": self._dtc,
             "FOREIGN_SENDER": 1 if self.foreign_sender else 0,
         }
+        echo = self.request_counter_echo  # the gateway's round-trip monitor reads it
+        values["REQUEST_COUNTER_ECHO"] = 0 if echo is None else echo
+        values["REQUEST_ECHO_VALID"] = "NONE" if echo is None else "VALID"
         for name, value in values.items():
             sig = self._status_sigs[name]
             if isinstance(value, float):  # never let a physical value overflow its bits

@@ -554,6 +554,10 @@ class _Bench:
         report["brake_channels"] = self.brakes.report(
             gateway_first_brake_t_s=next((t for t, d in self.pwm.trace if d > 0.0), None))
         report["state_changes"] = self.events.changes_named(db)
+        # the gateway's round-trip monitor (actuation.link_monitor): request -> its echo
+        lm = self.requester.link_monitor
+        report["link_round_trip"] = {**lm.stats, "max_round_trip_s": round(
+            lm.stats["max_round_trip_s"], 4), "threshold_s": lm.max_s, "late_at_end": lm.late}
         # a timed fault the run never reached, or @brake without a brake request
         report["faults_not_fired"] = opts.faults.not_fired(self.t_end, armed)
         report["realtime_slip_s"] = round(self.pacer.slipped_s, 4) if self.realtime else None

@@ -86,7 +86,7 @@ class RoundTripMonitor:
         self.last_s: float | None = None  # the latest measurement (None: stale echo)
         self.why: str | None = None  # while late: what was measured
         self.stats = {"samples": 0, "late_samples": 0, "stale_echoes": 0, "max_round_trip_s": 0.0,
-                      "late_events": 0}
+                      "late_events": 0, "first_late_t_s": None}
 
     def sent(self, counter: int, t_s: float) -> None:
         """A request frame with E2E COUNTER ``counter`` left at ``t_s`` (requester clock)."""
@@ -137,6 +137,8 @@ class RoundTripMonitor:
                 self.late = True
                 self.why = why
                 self.stats["late_events"] += 1
+                if self.stats["first_late_t_s"] is None:
+                    self.stats["first_late_t_s"] = t_s
                 log.error("CAN request path late: %s (%d status frames in a row, t=%.3f s) -> "
                           "CAN path degraded, PWM backup armed", why, self._bad, t_s)
             elif self.late:

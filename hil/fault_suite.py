@@ -14,7 +14,8 @@ A case's ``kind`` says what is expected of it:
 * ``can`` / ``ecu`` (a fault on the request path or of the brake ECU): detected (by the ECU:
   ECU_STATE TIMEOUT/FAULT, a fault REJECT_REASON, a DTC, FOREIGN_SENDER, or its E2E receiver
   counting lost/wrong frames, timed by feeding the trace's request frames to a receiver with the
-  ECU's E2E settings; by the gateway: the supervisor's CAN-degraded decision, a heartbeat
+  ECU's E2E settings; by the gateway: the supervisor's CAN-degraded decision, its round-trip
+  monitor reporting the request path late (``link_round_trip.first_late_t_s``), a heartbeat
   FAULT_CODE of the CAN path; ``detection_delay_s`` = the first of these - the injection), the
   collision avoided (through the PWM channel where CAN is lost), and no brake the gateway did not
   ask for (``unrequested_brake``: a channel braking before the gateway's policy first commanded
@@ -100,7 +101,8 @@ _ECU_STATES = {"TIMEOUT", "FAULT"}
 _ECU_REJECTS = {"CRC", "COUNTER", "TIMEOUT", "RANGE", "SECOND_SENDER", "DLC", "FAULT_LATCHED",
                 "FOREIGN_SENDER"}  # not NONE, REQUALIFYING, NOT_ARMED, STANDSTILL, DRIVER_OVERRIDE
 _ECU_E2E = ("OKSOMELOST", "WRONGSEQUENCE", "ERROR", "REPEATED")
-_GW_CAN_CODES = {"ECU_LOST", "ECU_FAULT", "E2E_ERROR", "ECU_IMPLAUSIBLE", "FOREIGN_SENDER"}
+_GW_CAN_CODES = {"ECU_LOST", "ECU_FAULT", "E2E_ERROR", "ECU_IMPLAUSIBLE", "FOREIGN_SENDER",
+                 "LINK_LATENCY"}
 _GW_CAMERA_CODES = {"CAMERA_LOST", "PERCEPTION_STALE"}
 _BRAKE_MODES = {"PARTIAL", "FULL"}
 
@@ -208,6 +210,10 @@ def _detections(rep: dict, ch: dict, t0: float | None, kind: str):
                 and armed >= t0 - 1e-9:
             # the supervisor's own decision, seen before its next 100 ms heartbeat says it
             gw.append((armed, "supervisor CAN degraded"))
+        late = (rep.get("link_round_trip") or {}).get("first_late_t_s")
+        if kind != "camera" and late is not None and late >= t0 - 1e-9:
+            # the round-trip monitor (actuation.link_monitor): request -> echo too slow
+            gw.append((late, "round trip late"))
         hit = _first(ch, "FAULT_CODE", _GW_CAMERA_CODES if kind == "camera" else _GW_CAN_CODES,
                      t0)
         if hit:

@@ -79,7 +79,8 @@ def status_payload(db, counter, **values):
     msg = db.get_message_by_name("BRAKE_ECU_STATUS")
     sig = {"CRC": 0, "COUNTER": 0, "ECU_STATE": "ACTIVE", "ACTUAL_DECEL": 2.0,
            "BRAKE_PRESSURE": 20.0, "REQUEST_ACCEPTED": "ACCEPTED", "REJECT_REASON": "NONE",
-           "COMMANDED_DECEL": 4.0, "DTC": "NONE", "FOREIGN_SENDER": 0}
+           "COMMANDED_DECEL": 4.0, "DTC": "NONE", "FOREIGN_SENDER": 0,
+           "REQUEST_COUNTER_ECHO": 0, "REQUEST_ECHO_VALID": "NONE"}
     sig.update(values)
     return protect(msg, msg.encode(sig, strict=False), counter)
 

@@ -151,7 +151,8 @@ def test_gateway_ignores_forged_ecu_status(db, keys, virtual_bus_pair):
             plain = st.encode({"CRC": 0, "COUNTER": 0, "ECU_STATE": "ACTIVE", "ACTUAL_DECEL": 6.0,
                                "BRAKE_PRESSURE": 60.0, "REQUEST_ACCEPTED": 1,
                                "REJECT_REASON": 0, "COMMANDED_DECEL": 6.0, "DTC": 0,
-                               "FOREIGN_SENDER": 0})
+                               "FOREIGN_SENDER": 0, "REQUEST_COUNTER_ECHO": 0,
+                               "REQUEST_ECHO_VALID": 0})
             evil_bus.send(can.Message(arbitration_id=st.frame_id,
                                       data=e2e_protect(st, plain, k % 16), is_extended_id=False))
             evil_bus.send(can.Message(arbitration_id=lay.auth_frame_id, data=bytes([k % 256, 0x10])

@@ -47,3 +47,23 @@ def test_ecu_process_stopped_is_detected_on_vcan0(tmp_path):
     assert rep["heartbeat_flags_seen"].get("ECU_LOST", 0) > 0
     assert rep["gateway_final_fault_code"] == "ECU_LOST"
     assert rep["frames_recorded"] == rep["frames_sent"]
+
+
+@pytest.mark.parametrize("faults,late", [([], False), (["delay:50ms"], True)])
+def test_round_trip_monitor_on_vcan0_with_the_ecu_process(tmp_path, faults, late):
+    """On a real bus, with the ECU's own 10 ms real-time loop and scheduling jitter: no fault ->
+    no late echo; delay:50ms -> the gateway reports LINK_LATENCY and arms the PWM backup."""
+    scn = apply_overrides(get_scenario("ccrs"), ["ego_speed_kmh=20", "ttc_start_s=2.5",
+                                                 "duration_s=2.5"])
+    rep = run(RunOptions(scn, tmp_path, bus=BusSpec("socketcan", "vcan0"), plot=False,
+                         faults=parse_faults(faults)))
+    lrt = rep["link_round_trip"]
+    assert lrt["samples"] > 100
+    codes = [v for _, v in rep["state_changes"]["FAULT_CODE"]]
+    if late:
+        assert lrt["late_events"] >= 1 and lrt["first_late_t_s"] < 0.5
+        assert lrt["max_round_trip_s"] >= 0.05 and "LINK_LATENCY" in codes
+        assert rep["brake_channels"]["pwm"]["first_armed_t_s"] is not None
+    else:
+        assert lrt["late_events"] == 0 and lrt["stale_echoes"] == 0
+        assert lrt["max_round_trip_s"] < lrt["threshold_s"] and "LINK_LATENCY" not in codes

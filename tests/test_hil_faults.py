@@ -329,6 +329,10 @@ def test_delay_shifts_braking_and_e2e_cannot_see_it(tmp_path, db, baseline):
     rep = _run(tmp_path, ["delay:50ms"])
     _assert_trace_complete(rep)
     assert rep["e2e_errors"] == 0  # Profile 2 carries no time: a constant latency passes
+    # ... the gateway's round-trip monitor sees it (request -> echo 50..61 ms > 30 ms)
+    lrt = rep["link_round_trip"]
+    assert lrt["late_events"] == 1 and 0.05 <= lrt["max_round_trip_s"] <= 0.061
+    assert baseline["link_round_trip"]["late_events"] == 0
 
     def first_active(r):
         frames, _ = _frames(db, r)

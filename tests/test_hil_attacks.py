@@ -92,6 +92,11 @@ def test_secoc_bench_changes_nothing_the_car_does_and_authenticates_every_frame(
     assert off.get("secoc") is None  # reports without SecOC and attack are as before
     sec = on["secoc"]
     assert sec["enabled"] and sec["ecu_rejected"] == 0
+    # the round-trip monitor works on verified status frames only, and finds them on time
+    for rep in (off, on):
+        lrt = rep["link_round_trip"]
+        assert lrt["samples"] > 200 and lrt["late_samples"] == 0 and lrt["stale_echoes"] == 0
+        assert lrt["max_round_trip_s"] <= 0.011
     sent = on["frames_sent_by_node"]
     # every genuine request and dynamics frame reached the ECU core through the verifier (but
     # the last of each, sent after the ECU's last tick of the run)

@@ -151,8 +151,8 @@ def test_gateway_ignores_forged_ecu_status(db, keys, virtual_bus_pair):
             plain = st.encode({"CRC": 0, "COUNTER": 0, "ECU_STATE": "ACTIVE", "ACTUAL_DECEL": 6.0,
                                "BRAKE_PRESSURE": 60.0, "REQUEST_ACCEPTED": 1,
                                "REJECT_REASON": 0, "COMMANDED_DECEL": 6.0, "DTC": 0,
-                               "FOREIGN_SENDER": 0, "REQUEST_COUNTER_ECHO": 0,
-                               "REQUEST_ECHO_VALID": 0})
+                               "FOREIGN_SENDER": 0, "REQUEST_COUNTER_ECHO": (k + 9) % 16,
+                               "REQUEST_ECHO_VALID": 1})  # echoes the round-trip monitor must not use
             evil_bus.send(can.Message(arbitration_id=st.frame_id,
                                       data=e2e_protect(st, plain, k % 16), is_extended_id=False))
             evil_bus.send(can.Message(arbitration_id=lay.auth_frame_id, data=bytes([k % 256, 0x10])
@@ -161,6 +161,7 @@ def test_gateway_ignores_forged_ecu_status(db, keys, virtual_bus_pair):
         fb = req.poll(now_s=0.3)
         assert fb.lost and fb.state == "UNKNOWN"
         assert req.stats["status_secoc"]["accepted"] == 0
+        assert req.link_monitor.stats["samples"] == 0 and not req.link_monitor.late
         assert req.stats["status_secoc"]["unsynced"] + req.stats["status_secoc"]["forged"] == 30
     finally:
         req.stop()

@@ -21,8 +21,9 @@ Ambiguity (the 4-bit counter wraps): the match is unambiguous while the requeste
 16 requests after the echoed one before the status arrived, i.e. for round trips below
 16 x 10 ms = 160 ms (one cycle less per extra frame of a REQUEST_MODE change in that time). A
 longer round trip reads short by a multiple of 16 request periods, never long, so the wrap cannot
-raise a false alarm; a steady delay of 160..190 ms reads below the default threshold (its onset
-is still seen: frames stop arriving and the ECU reports TIMEOUT after 30 ms).
+raise a false alarm; a steady delay of 160..190 ms reads below the default threshold (when it
+starts on a running request stream its onset is still seen: frames stop arriving and the ECU
+reports TIMEOUT after 30 ms).
 
 Other samples:
 

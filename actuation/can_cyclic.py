@@ -20,6 +20,7 @@ import os
 import threading
 import time
 import warnings
+from typing import Callable
 
 import can
 
@@ -60,6 +61,7 @@ class _CyclicFrame:
         self.skipped = 0
         self.secoc = None  # actuation.secoc_tx.GatewaySecOC when [can] secoc = true
         self.secoc_after: list[can.Message] = []  # sent by _SendGate right after the frame
+        self.on_counter: Callable[[int], None] | None = None  # told each counter it assigns
 
     def pace(self, now: float) -> None:
         """Keep the cyclic thread on the DBC cycle time: no catch-up bursts.
@@ -103,6 +105,8 @@ class _CyclicFrame:
         data = self._protected.get(counter)
         if data is None:
             data = self._protected[counter] = protect(self.message, self._payload, counter)
+        if self.on_counter is not None:
+            self.on_counter(counter)
         self.counter = (counter + 1) % COUNTER_MODULO
         return data
 

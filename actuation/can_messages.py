@@ -56,7 +56,7 @@ SYSTEM_STATES = ("INIT", "OK", "DEGRADED", "FAULT", "SHUTDOWN")
 #: FAULT_CODE names of the DBC's VCAS_HEARTBEAT (checked against the DBC when encoding).
 FAULT_CODES = ("NONE", "PERCEPTION_STALE", "CAMERA_LOST", "ECU_LOST", "ECU_FAULT", "E2E_ERROR",
                "PWM_FAULT", "CONFIG", "DRIVER_OVERRIDE", "CRASH", "ECU_IMPLAUSIBLE",
-               "FOREIGN_SENDER")
+               "FOREIGN_SENDER", "LINK_LATENCY")
 
 
 @dataclass(frozen=True, slots=True)

@@ -147,6 +147,8 @@ class _EcuMonitor:
                 dtc=str(d.get("DTC", "NONE")),
                 foreign_sender=d.get("FOREIGN_SENDER") in ("SEEN", 1),
             )
+            echo_valid = d.get("REQUEST_ECHO_VALID") in ("VALID", 1)
+            self.link_monitor.echo(int(d["REQUEST_COUNTER_ECHO"]) if echo_valid else None, now)
 
     def _on_dynamics(self, data: bytes, now: float) -> None:
         """VEHICLE_DYNAMICS: the ego speed of a frame the E2E receiver finds usable, else none."""

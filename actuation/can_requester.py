@@ -72,6 +72,7 @@ from actuation.can_messages import (DYNAMICS, ECU_STATES, FAULT_CODES, HEARTBEAT
                                     encode_request, heartbeat_signals, request_signals)
 from actuation.can_receive import _EcuMonitor
 from actuation.command import BrakeCommand, BrakeReason
+from actuation.link_monitor import RoundTripMonitor
 from dbc import ContractError, load_database, validate_contract
 from dbc.e2e import E2EConfig, data_id_list
 from vcas.config import check_range
@@ -103,7 +104,8 @@ _NOTIFIER_TIMEOUT_S = 0.05  # how often the Notifier thread re-checks for stop()
 #: Plausible ranges (s) of the [can] times. ecu_timeout_s: at least two 10 ms status cycles, at
 #: most 1 s (beyond it, a lost ECU goes unnoticed while the car covers metres).
 CAN_TIME_RANGES_S = {"request_period_s": (0.001, 1.0), "heartbeat_period_s": (0.001, 10.0),
-                     "ecu_timeout_s": (0.02, 1.0), "send_timeout_s": (0.0001, 0.1)}
+                     "ecu_timeout_s": (0.02, 1.0), "send_timeout_s": (0.0001, 0.1),
+                     "round_trip_max_s": (0.005, 0.15)}  # below the 160 ms counter wrap
 
 
 @dataclass(frozen=True, slots=True)
@@ -116,6 +118,7 @@ class CanConfig:
     request_period_s: float = 0.01  # VCAS_BRAKE_REQUEST cycle (DBC GenMsgCycleTime 10 ms)
     heartbeat_period_s: float = 0.1  # VCAS_HEARTBEAT cycle (DBC GenMsgCycleTime 100 ms)
     ecu_timeout_s: float = 0.1  # no usable BRAKE_ECU_STATUS for longer -> ECU lost (10 cycles)
+    round_trip_max_s: float = 0.03  # request -> its echo in BRAKE_ECU_STATUS (actuation.link_monitor)
     e2e_max_delta_counter: int = 2  # counter jump still accepted (2 = one lost frame tolerated)
     e2e_window_size: int = 8  # E2E state machine: statuses remembered
     e2e_max_errors_valid: int = 2  # more errors than this in the window -> INVALID
@@ -229,6 +232,9 @@ class BrakeRequester(_CyclicSender, _EcuMonitor, can.Listener):
         self._hb = _CyclicFrame(hb, config.heartbeat_period_s,
                                 _encode_plain(db, HEARTBEAT, heartbeat_signals(db, self._heartbeat)))
         self._frames = (self._request, self._hb)
+        # round trip request -> echo in BRAKE_ECU_STATUS, on the clock that stamps receptions
+        self.link_monitor = RoundTripMonitor(config.round_trip_max_s)
+        self._request.on_counter = lambda c: self.link_monitor.sent(c, self._now(None))
         if config.secoc:  # SecOC authenticator frames in every request send path
             from actuation.secoc_tx import GatewaySecOC
 

@@ -25,6 +25,9 @@ Reactions (see README "Actuation" for the table):
 * **ECU implausible** (:mod:`actuation.plausibility`): the ECU's ECU_STATE or COMMANDED_DECEL
   does not follow the request within ``plausibility_time_s`` -> fault ECU_IMPLAUSIBLE, latched
   until restart: heartbeat ECU_IMPLAUSIBLE, CAN sends NONE, PWM path only, logged once.
+* **Request path late** (:mod:`actuation.link_monitor`): the round trip request -> its echo in
+  BRAKE_ECU_STATUS above ``[can] round_trip_max_s`` for 3 status frames -> CAN path degraded,
+  FAULT_CODE LINK_LATENCY, PWM backup armed, logged; clears after 10 on-time status frames.
 * **Foreign node on the request id**: a VCAS_BRAKE_REQUEST frame this node did not send (a bus
   never hands a node its own frames) or the ECU's FOREIGN_SENDER flag -> heartbeat
   FOREIGN_REQUEST and FAULT_CODE FOREIGN_SENDER while it lasts (``foreign_hold_s``), logged at

@@ -110,8 +110,13 @@ class _HealthMonitor:
         # even though the ECU itself is fine (a single reject, e.g. the first frame, is normal)
         mangled = (self._rejected_since is not None
                    and self._last_now - self._rejected_since >= self.config.reject_persist_s)
-        degraded = lost or fault or timeout or mangled or self._can_bad() or bool(self._implausible)
+        degraded = (lost or fault or timeout or mangled or self._can_bad() or bool(self._implausible)
+                    or self._link_late())
         return degraded, lost, fault, timeout or mangled
+
+    def _link_late(self) -> bool:
+        """The request path's round trip is late (actuation.link_monitor, debounced)."""
+        return bool(getattr(getattr(self.requester, "link_monitor", None), "late", False))
 
     def _fault_code(self, now: float, flags: tuple[bool, bool, bool, bool] | None = None) -> str:
         """FAULT_CODE now; ``flags``: :meth:`_can_flags` already computed for this state."""
@@ -129,6 +134,8 @@ class _HealthMonitor:
             return "ECU_LOST"
         if self._foreign_now(now):
             return "FOREIGN_SENDER"
+        if self._link_late():
+            return "LINK_LATENCY"
         if timeout or self._can_bad() or (fb is not None and fb.e2e_status in
                                           ("ERROR", "WRONGSEQUENCE", "REPEATED")):
             return "E2E_ERROR"

@@ -74,7 +74,8 @@ def _status(db, counter, state, decel):
     msg = db.get_message_by_name("BRAKE_ECU_STATUS")
     sig = {"CRC": 0, "COUNTER": 0, "ECU_STATE": state, "ACTUAL_DECEL": decel,
            "BRAKE_PRESSURE": 10.0 * decel, "REQUEST_ACCEPTED": "ACCEPTED", "REJECT_REASON": "NONE",
-           "COMMANDED_DECEL": decel, "DTC": "NONE", "FOREIGN_SENDER": 0}
+           "COMMANDED_DECEL": decel, "DTC": "NONE", "FOREIGN_SENDER": 0,
+           "REQUEST_COUNTER_ECHO": counter, "REQUEST_ECHO_VALID": "VALID"}
     return can.Message(arbitration_id=msg.frame_id, is_extended_id=False,
                        data=protect(msg, msg.encode(sig, strict=False), counter))
 

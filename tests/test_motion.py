@@ -274,6 +274,57 @@ def test_estimator_cut_box_keeps_a_sane_ttc():
             assert e.ttc_s[0] == pytest.approx(x / v, rel=0.15)
 
 
+def _approach_with_detector_cut_boxes(cfg: MotionConfig, short_px: float):
+    """CCRs 10 km/h on the default rig (640x360), the target's box as a real detector gives it
+    once the car's bottom has left the image: ending ``short_px`` above the tile's bottom row
+    (YOLOX on the camera bench: 5-13 px at 720 rows), not on it. (x, range, TTC) per frame."""
+    v = 10 / 3.6
+    est = MotionEstimator(RIG, 30.0, cfg)
+    rng = np.random.default_rng(5)
+    out = []
+    for k in range(int(8.5 / v * 30)):
+        x = 10.0 - v * k / 30
+        b = rear_box_px(CENTER, x, 0.0) + rng.normal(0, 0.3, 4)
+        if b[3] > 360.0 - short_px:
+            b[3] = 360.0 - short_px
+        e = est.update(k / 30, k, [1], [1], [b], [True], ["car"])
+        out.append((x, e.range_m[0], e.ttc_s[0]))
+    return out
+
+
+@pytest.mark.parametrize("short_px", [2.5, 4.0, 6.0])
+def test_estimator_box_cut_short_of_the_edge_keeps_the_range_falling(short_px):
+    """The box ends a few pixels above the bottom row (1-3 % of its height): it is cut all the
+    same, the ground cue drops out and the width gives the range, which follows the car in to
+    1.5 m instead of freezing at the edge's ground range (about 4 m); the TTC stays right."""
+    for x, r, ttc in _approach_with_detector_cut_boxes(MotionConfig(), short_px):
+        if 1.5 < x < 3.6:
+            assert r == pytest.approx(x, abs=0.25 + 0.1 * x)
+            assert ttc == pytest.approx(x / (10 / 3.6), rel=0.2)
+
+
+def test_estimator_absolute_edge_margin_alone_freezes_the_range_of_a_cut_box():
+    """The failure the relative margin removes (the camera bench's CCRs 10 km/h): with only the
+    2 px margin a box ending 4 px short of the edge is read as whole, its bottom as the car's
+    contact with the road: the range stays above 3.7 m while the car comes to 2 m."""
+    frames = _approach_with_detector_cut_boxes(MotionConfig(edge_margin_rel=0.0), 4.0)
+    near = [r for x, r, _ in frames if 1.5 < x < 2.5]
+    assert near and min(near) > 3.7
+
+
+def test_estimator_relative_edge_margin_leaves_whole_boxes_whole():
+    """A car whose box bottom lies more than edge_margin_rel of its height above the edge keeps
+    its ground cue: the range of a standing car at 4.5 m (bottom 20 px above the edge) is as
+    exact as the ground cue's, tighter than the width cue alone gives."""
+    b = rear_box_px(CENTER, 4.5, 0.0)
+    assert 360 - b[3] > MotionConfig().edge_margin_rel * (b[3] - b[1]) + 5
+    both = MotionEstimator(RIG, 30.0).update(0.0, 0, [1], [1], [b], [True], ["car"])
+    width_only = MotionEstimator(RIG, 30.0, MotionConfig(edge_margin_rel=0.45)).update(
+        0.0, 0, [1], [1], [b], [True], ["car"])
+    assert both.range_m[0] == pytest.approx(4.5, abs=0.02)
+    assert both.range_std_m[0] < 0.5 * width_only.range_std_m[0]
+
+
 def test_estimator_input_checks():
     with pytest.raises(InvalidFrameRate):
         MotionEstimator(RIG, 0.0)
@@ -301,6 +352,12 @@ def test_motion_config_validation():
         MotionConfig(object_widths_m={"car": -1.0})
     with pytest.raises(ValueError):
         MotionConfig(ground_row_std_px=float("nan"))
+    for bad in (-0.01, 0.5, 0.9):
+        with pytest.raises(ValueError, match="edge_margin_rel"):
+            MotionConfig(edge_margin_rel=bad)
+    with pytest.raises(ValueError, match="edge_margin_px"):
+        MotionConfig(edge_margin_px=-1.0)
+    MotionConfig(edge_margin_rel=0.0)  # the absolute margin alone is allowed
 
 
 def test_motion_estimates_are_read_only_copies():

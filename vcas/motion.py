@@ -87,6 +87,11 @@ class MotionConfig:
     box_width_std_px: float = 1.5  # detector jitter of a box width
     ground_row_std_px: float = 1.5  # box-bottom jitter + road pitch / camera pitch error, as rows
     edge_margin_px: float = 2.0  # a box this close to a tile edge is cut off: that cue is skipped
+    # ... or this fraction of its own size (height for top / bottom, width for the sides): a
+    # real detector's box of a car cut by the frame ends short of the edge (YOLOX on the camera
+    # bench, 1280x720: 5-13 px above the bottom row, 1-3 % of the box height), and a ground
+    # cue read from that bottom freezes the range at the edge's range (about 4.1 m)
+    edge_margin_rel: float = 0.04
     max_range_m: float = 150.0  # range estimates beyond this are dropped
     min_box_height_px: float = 6.0  # smaller boxes get no range / TTC
     range_jerk_psd_m2ps5: float = 20.0  # range filter: white-jerk spectral density [m^2/s^5]
@@ -120,6 +125,9 @@ class MotionConfig:
                 raise ValueError(f"{k} must be > 0, got {getattr(self, k)}")
         if self.min_updates < 2:
             raise ValueError(f"min_updates must be >= 2, got {self.min_updates}")
+        if self.edge_margin_px < 0 or not 0 <= self.edge_margin_rel < 0.5:
+            raise ValueError(f"need edge_margin_px >= 0 and 0 <= edge_margin_rel < 0.5, got "
+                             f"{self.edge_margin_px}, {self.edge_margin_rel}")
 
 
 # -- vectorised filters --------------------------------------------------------------------------
@@ -459,15 +467,18 @@ class MotionEstimator:
             gp = np.where(below[:, None], pos[:, :2] + t[:, None] * ray[:, :2], np.nan)
             dxdv = -pos[:, 2] * (down[:, 0] * rz - ray[:, 0] * down[:, 2]) / (rz * rz) / f
             sg = np.abs(dxdv) * cfg.ground_row_std_px
-            cut_bottom = v >= th - cfg.edge_margin_px
-            height_ok[sel] &= ~cut_bottom & (b[:, 1] > cfg.edge_margin_px)
+            # the edge margins: absolute, or relative to the box's size in that direction
+            mh = np.maximum(cfg.edge_margin_px, cfg.edge_margin_rel * (b[:, 3] - b[:, 1]))
+            mw = np.maximum(cfg.edge_margin_px, cfg.edge_margin_rel * (b[:, 2] - b[:, 0]))
+            cut_bottom = v >= th - mh
+            height_ok[sel] &= ~cut_bottom & (b[:, 1] > mh)
             gp[:, 0] = np.where(cut_bottom | ~(gp[:, 0] > 0), np.nan, gp[:, 0])
             # known width: camera depth Z = f W / w
             wpx = b[:, 2] - b[:, 0]
             z = f * widths[sel] / wpx  # wpx > 0 (good)
             wp = pos[:, :2] + z[:, None] * ray[:, :2]
             sw = np.abs(z) * np.hypot(cfg.box_width_std_px / wpx, cfg.object_width_rel_std)
-            cut_side = (b[:, 0] <= cfg.edge_margin_px) | (b[:, 2] >= tw - cfg.edge_margin_px)
+            cut_side = (b[:, 0] <= mw) | (b[:, 2] >= tw - mw)
             width_ok[sel] &= ~cut_side
             wp[:, 0] = np.where(cut_side | ~(wp[:, 0] > 0), np.nan, wp[:, 0])
             # inverse-variance fusion of the two cues (fuse_inverse_variance, inlined: it runs

@@ -215,6 +215,52 @@ def test_near_zone_dead_reckons_the_ttb_from_the_entry():
     assert ttb0 - CFG.partial_lead_s <= first <= ttb0 - CFG.partial_lead_s + 3 * dt
 
 
+def _enter_near_zone(vc_entry):
+    """A scorer whose track 1 entered the near zone closing at ``vc_entry``; (scorer, t, r,
+    TTB stored at the entry)."""
+    sc = TtcScorer()
+    dt = 1 / 30
+    t, r = 0.0, 6.0
+    while r > CFG.near_range_m:
+        sc.assess([_closing(t, r, vc_entry)], t)
+        t += dt
+        r -= vc_entry * dt
+    out = sc.assess([_closing(t, r, vc_entry)], t)
+    assert out.details["near"] is False and 1 in sc._near
+    return sc, t, r, out.details["ttb_s"]
+
+
+def test_near_zone_takes_a_measured_earlier_last_moment():
+    """The camera bench's CCRs 10 km/h: a real detector's boxes under-read the closing speed at
+    the entry (2.0 m/s for 2.8), so the dead-reckoned TTB is late; the ranges read from the box
+    width then show the car nearer than the entry's motion says. The TTB is the measured one
+    where that is earlier, and the brake comes when the true motion needs it."""
+    sc, t0, r0, ttb0 = _enter_near_zone(2.0)
+    dt, v_true, r = 1 / 30, 2.8, r0
+    for k in range(1, 30):
+        t = t0 + k * dt
+        r -= v_true * dt
+        out = sc.assess([_closing(t, r, v_true)], t)
+        measured = time_to_brake_s(r, v_true, 0.0, A, T, M)
+        assert out.details["ttb_s"] == pytest.approx(min(ttb0 - k * dt, measured), abs=1e-9)
+        if measured < ttb0 - k * dt - 0.05:
+            break
+    else:
+        raise AssertionError("the measured TTB never fell below the dead-reckoned one")
+
+
+@settings(max_examples=60, deadline=None)
+@given(st.lists(st.tuples(st.floats(0.3, 6.0), st.floats(-3.0, 6.0)), min_size=1, max_size=25))
+def test_near_zone_ttb_never_later_than_the_dead_reckoning(frames):
+    """Whatever perception measures inside the near zone (ranges that freeze, jump away or
+    come nearer; opening or closing), the TTB is never later than the entry's dead reckoning."""
+    sc, t0, _, ttb0 = _enter_near_zone(2.8)
+    for k, (r, vc) in enumerate(frames, start=1):
+        t = t0 + k / 30
+        out = sc.assess([info(range_m=r, rate_per_s=vc / r, closing_speed_mps=vc)], t)
+        assert out.details["ttb_s"] <= ttb0 - (t - t0) + 1e-9
+
+
 def test_near_zone_needs_a_closing_entry_and_forgets_a_lost_track():
     sc = TtcScorer()
     # inside the near zone but not closing: no memory, no threat

@@ -82,8 +82,11 @@ Scorer ``ttc`` (default): last-moment braking and a forward collision warning
        near_range_m (4.5 m) leaves a margin for a jittered range. The frame a candidate
        first has r <= near_range_m while closing (v_c > 0, TTC_eff <= ttc_warn_s) stores its TTB
        (after 6c and 7b) and time t_e; from then on, until the track is no longer a candidate,
-       its TTB is TTB(t_e) - (t - t_e), whatever perception measures (the motion at the entry
-       held: TTB falls 1:1 with time, step 6).
+       its TTB is min(TTB(t_e) - (t - t_e), TTB measured now): the motion at the entry held
+       (TTB falls 1:1 with time, step 6) whatever perception measures, unless what it measures
+       puts the last moment earlier (a range that freezes or jumps away when the box leaves the
+       image cannot delay the brake; a closing speed under-read at the entry, as a real
+       detector's boxes give at 2.8 m/s, is corrected by the ranges read from the box width).
     6c. With the ego's speed v_e (``assess(..., ego_speed_mps=...)``: VEHICLE_DYNAMICS as the
        gateway reads it; unknown, stale or not a finite number >= 0: skipped) the lead's own
        speed is known, so a lead that stops before the relative motion would is not assumed to
@@ -693,7 +696,9 @@ class TtcScorer(RiskScorer):
         near_entry = (near_ttb_s is None and ttb is not None and r is not None and vc is not None
                       and vc > 0 and r <= cfg.near_range_m)
         if near_ttb_s is not None:
-            ttb = near_ttb_s  # step 6b: blind near zone, dead-reckoned from the entry
+            # step 6b: blind near zone, dead-reckoned from the entry; a measurement that puts
+            # the last moment earlier still counts (never one that puts it later)
+            ttb = near_ttb_s if ttb is None else min(near_ttb_s, ttb)
         # the warning (step 9) counts only a significant closing acceleration: a driver warned
         # by noise learns to ignore the warning
         ttb_fcw = ttb if a_fcw >= a_eff or near_ttb_s is not None else self._ttb(

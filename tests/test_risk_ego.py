@@ -1,7 +1,8 @@
 """The ego's own speed in the brake decision (vcas.risk step 6c: the stopping-distance form when
 the lead stops first), the blind near zone (step 6b: TTB dead-reckoned from the entry), the
-warning's own evidence rules (step 9: 2-sigma closing acceleration, track age), and the path the
-ego speed takes: VEHICLE_DYNAMICS -> BrakeRequester -> Supervisor -> PerceptionBackend -> assess.
+warning's own evidence rules (step 9: closing acceleration from 1 sigma of the measured noise,
+track age), and the path the ego speed takes:
+VEHICLE_DYNAMICS -> BrakeRequester -> Supervisor -> PerceptionBackend -> assess.
 """
 from __future__ import annotations
 
@@ -250,14 +251,19 @@ def test_warning_waits_for_a_track_scored_min_frames():
         assert ws.index(True) == n - 1 + c.fcw_debounce_frames - 1
 
 
-@pytest.mark.parametrize("z,counts", [(1.99, False), (2.0, True), (3.0, True), (1.0, False)])
-def test_warning_counts_a_closing_acceleration_from_2_sigma(z, counts):
-    """Equal speeds 25 m apart, the lead's deceleration 5 m/s^2 at z sigma: the warning predicts
-    with it only from fcw_accel_min_sigma on (the brake decision counts it from 0.3 sigma)."""
+@pytest.mark.parametrize("z,lam,counts", [(0.99, None, False), (1.0, None, True), (3.0, None, True),
+                                           (1.0, 1.0, True),
+                                           (1.99, 4.0, False), (2.0, 4.0, True),
+                                           (2.99, 9.0, False), (3.0, 9.0, True)])
+def test_warning_counts_a_closing_acceleration_from_1_sigma_of_the_measured_noise(z, lam, counts):
+    """Equal speeds 25 m apart, the lead's deceleration 5 m/s^2 at z model sigma: the warning
+    predicts with it only from fcw_accel_min_sigma (1) times sqrt(lambda) on, lambda the measured
+    noise over the modelled (the brake decision counts it from 0.3 model sigma)."""
     a = 5.0
     sc = TtcScorer()
     c, _, _, det = sc.evaluate(info(range_m=25.0, rate_per_s=0.0, closing_speed_mps=0.0,
-                                    closing_accel_mps2=a, closing_accel_std_mps2=a / z))
+                                    closing_accel_mps2=a, closing_accel_std_mps2=a / z,
+                                    noise_scale=lam))
     assert det["ttb_s"] is not None and det["ttb_s"] < CFG.fcw_lead_s
     if counts:
         assert det["ttb_fcw_s"] == pytest.approx(det["ttb_s"])

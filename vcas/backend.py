@@ -70,7 +70,7 @@ class PerceptionResult:
 #: MotionEstimates arrays copied into TrackInfo fields of the same name
 _INFO_FIELDS = ("speed_kmh", "rel_accel", "ttc_s", "range_m", "closing_speed_mps", "lateral_m",
                 "closing_accel_mps2", "closing_accel_std_mps2", "ttc_scale_s", "ttc_range_s",
-                "range_std_m", "rate_per_s", "rate_std_per_s")
+                "range_std_m", "rate_per_s", "rate_std_per_s", "noise_scale")
 
 
 _INF = math.inf

@@ -33,6 +33,16 @@ form of dt / (s - 1)). There are two, on the box width and on its height, each f
 that dimension is not cut by the tile edge. The range filter gives rho_r = v_c / r. The rates
 are fused by inverse variance; TTC = 1 / rho when rho > min_closing_rate_per_s (closing), else
 None. The filters measure the detection box a track matched, not the tracker's Kalman box.
+
+Measured noise (``MotionEstimates.noise_scale``): per filter, lambda = mean(d2^2) / (6 R_model)
+over noise_window_s (exponential mean), d2 = z_k - 2 z_k-1 + z_k-2 the second difference of
+three measurements (range, or eta) in consecutive frames, R_model the variance the filter
+assumes for them: 1 when the boxes are as noisy as modelled, ~ (jitter / modelled jitter)^2 when
+noisier. White noise gives E[d2^2] = 6 R; a target's motion adds only a dt^2 (7 mm at 6 m/s^2,
+30 fps), so a lead that brakes does not read as noise (the innovations would). Clipped to
+[noise_scale_min, noise_scale_max]; a track reports the largest of its three filters. It
+changes no filter (gain and stds stay the model's); vcas.risk asks its decisions to persist
+longer and its warning's evidence to be stronger by it.
 """
 from __future__ import annotations
 
@@ -97,6 +107,11 @@ class MotionConfig:
     min_updates: int = 6  # measurements before a track reports TTC / closing speed
     min_closing_rate_per_s: float = 0.02  # fused 1/TTC below this is "not closing" (TTC > 50 s)
     max_coast_s: float = 0.3  # no rates / TTC for a track not measured for longer than this
+    # measured noise of each filter: lambda = mean(d2^2) / (6 R_model), d2 the second difference
+    # of three measurements in consecutive frames, exponentially averaged over this time
+    noise_window_s: float = 1.0
+    noise_scale_min: float = 1.0  # lambda is clipped to [min, max]: never below the model
+    noise_scale_max: float = 25.0
 
     def __post_init__(self) -> None:
         for f in dataclasses.fields(self):
@@ -115,11 +130,14 @@ class MotionConfig:
             raise ValueError(f"paper_queue_len must be an even number >= 2, got {self.paper_queue_len}")
         for k in ("object_width_rel_std", "box_width_std_px", "ground_row_std_px", "max_range_m",
                   "range_jerk_psd_m2ps5", "range_init_speed_std_mps", "range_init_accel_std_mps2",
-                  "scale_accel_psd_per_s3", "scale_init_rate_std_per_s", "max_coast_s"):
+                  "scale_accel_psd_per_s3", "scale_init_rate_std_per_s", "max_coast_s",
+                  "noise_window_s", "noise_scale_min"):
             if getattr(self, k) <= 0:
                 raise ValueError(f"{k} must be > 0, got {getattr(self, k)}")
         if self.min_updates < 2:
             raise ValueError(f"min_updates must be >= 2, got {self.min_updates}")
+        if self.noise_scale_max < self.noise_scale_min:
+            raise ValueError("need noise_scale_min <= noise_scale_max")
 
 
 # -- vectorised filters --------------------------------------------------------------------------
@@ -175,16 +193,19 @@ class _BatchKalman:
         self.x[rows] = self.x[rows] @ F.T
         self.P[rows] = F @ self.P[rows] @ F.T + q_scale * Q
 
-    def update(self, rows, z: np.ndarray, var_z: np.ndarray) -> None:
+    def update(self, rows, z: np.ndarray, var_z: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Returns the innovations nu = z - x_pred[0] and their predicted variances S."""
         P = self.P[rows]
         x = self.x[rows]
         S = P[:, 0, 0] + var_z
         K = P[:, :, 0] / S[:, None]
-        x = x + K * (z - x[:, 0])[:, None]
+        nu = z - x[:, 0]
+        x = x + K * nu[:, None]
         # Joseph-free form is fine for a scalar measurement; symmetrise against round-off.
         P = P - K[:, :, None] * P[:, 0, :][:, None, :]
         self.x[rows] = x
         self.P[rows] = (P + np.transpose(P, (0, 2, 1))) / 2
+        return nu, S
 
 
 @dataclass(frozen=True, slots=True)
@@ -205,12 +226,18 @@ class MotionEstimates:
     ttc_s: np.ndarray  # 1 / rate where closing, else NaN
     ttc_scale_s: np.ndarray  # scale-change cue alone
     ttc_range_s: np.ndarray  # range cue alone
+    # lambda of the range filter (its measured / modelled innovation variance, clipped); the
+    # stds above include sqrt(lambda). None: 1 for every track
+    noise_scale: np.ndarray | None = None
 
     def __post_init__(self) -> None:
         # frozen includes the arrays (as vcas.types): read-only copies, never the caller's
         n = None
         for f in dataclasses.fields(self):
-            arr = np.array(getattr(self, f.name), dtype=np.int64 if f.name == "track_ids"
+            v = getattr(self, f.name)
+            if v is None:  # noise_scale left out
+                v = np.ones(0 if n is None else n)
+            arr = np.array(v, dtype=np.int64 if f.name == "track_ids"
                            else np.float64, copy=True).reshape(-1)
             if n is None:
                 n = len(arr)
@@ -252,7 +279,14 @@ _STATE = (("_n_range", 0, (), np.int64), ("_n_scale", 0, (2,), np.int64),
           ("_t_meas", -np.inf, (), float), ("_t_meas_r", -np.inf, (), float),
           ("_last_c", np.nan, (2,), float), ("_last_frame", -1, (), np.int64),
           ("_speed_last", np.nan, (), float), ("_speeds", np.nan, ("q",), float),
-          ("_n_speeds", 0, (), np.int64))
+          ("_n_speeds", 0, (), np.int64),
+          # range filter innovations: exponential means of nu^2 and of S (covariance matching)
+          ("_lam_r", 1.0, (), float),  # range filter: measured / modelled noise (adaptive R)
+          # the last two range measurements and their frames (second differences, lambda)
+          ("_z_hist", np.nan, (2,), float), ("_f_hist", -9, (2,), np.int64),
+          # the same for the two scale filters of a track (eta of the width, of the height)
+          ("_lam_s", 1.0, (2,), float), ("_eta_hist", np.nan, (2, 2), float),
+          ("_f_hist_s", -9, (2, 2), np.int64))
 
 
 class MotionEstimator:
@@ -381,6 +415,24 @@ class MotionEstimator:
             self._params[key] = got
         return got
 
+    def _second_diff(self, z_hist: np.ndarray, f_hist: np.ndarray, lam: np.ndarray,
+                     idx: np.ndarray, z: np.ndarray, var_model: np.ndarray, frame_index: int,
+                     dt: float | None) -> None:
+        """lambda of the filters ``idx`` (in place) from this frame's measurements ``z``: where
+        the last two came in the two frames before, d2 = z - 2 z_-1 + z_-2 (variance 6 R for
+        white noise, nearly blind to the motion) and lambda moves toward d2^2 / (6 R_model)
+        with the time constant noise_window_s, clipped; then the history moves on."""
+        cfg = self.config
+        seq = (f_hist[idx, 1] == frame_index - 1) & (f_hist[idx, 0] == frame_index - 2)
+        if seq.any():
+            i = idx[seq]
+            d2 = z[seq] - 2.0 * z_hist[i, 1] + z_hist[i, 0]
+            k_a = 1.0 - math.exp(-(dt or 0.0) / cfg.noise_window_s)
+            lam[i] = np.clip(lam[i] + k_a * (d2 * d2 / (6.0 * var_model[seq]) - lam[i]),
+                             cfg.noise_scale_min, cfg.noise_scale_max)
+        z_hist[idx, 0], f_hist[idx, 0] = z_hist[idx, 1], f_hist[idx, 1]
+        z_hist[idx, 1], f_hist[idx, 1] = z, frame_index
+
     # -- per frame -------------------------------------------------------------------------
     def update(self, timestamp_s: float, frame_index: int, track_ids, camera_ids, xyxy_tile,
                measured, class_names, tile_sizes_wh: Sequence[tuple[int, int]] | None = None,
@@ -408,7 +460,7 @@ class MotionEstimator:
         self._align(ids)  # row i is track i from here on
         self._t_last = timestamp_s
         if n == 0:
-            return MotionEstimates(*([ids] + [_nan(0)] * 13))
+            return MotionEstimates(*([ids] + [_nan(0)] * 14))
         n_scale = self._n_scale[:n].reshape(-1)  # (2 n,) view: scale filter row 2 i + j
 
         # 1. predict every filter that already holds a state
@@ -495,6 +547,14 @@ class MotionEstimator:
         if old.any():
             rows = _rows(old)
             self._range.update(rows, r_meas[rows], r_sig[rows] ** 2)
+        if has_r.any():
+            # lambda from the second differences of three range measurements in consecutive
+            # frames: d2 = z_k - 2 z_k-1 + z_k-2 has variance 6 R (white noise) plus a_c dt^2
+            # (7 mm at 6 m/s^2, 30 fps): the noise, blind to the target's manoeuvres
+            # (the innovations are not: a lead that brakes would look like noise)
+            idx = np.flatnonzero(has_r)
+            self._second_diff(self._z_hist[:n], self._f_hist[:n], self._lam_r[:n], idx,
+                              r_meas[idx], r_sig[idx] ** 2, frame_index, dt)
         n_range[has_r] += 1
         self._lateral[:n][has_r] = y_meas[has_r]
         self._t_meas_r[:n][has_r] = timestamp_s
@@ -522,6 +582,12 @@ class MotionEstimator:
                     self._scale.update(r_s[rest], eta[rest], var_eta[rest])
             else:
                 self._scale.update(r_s, eta, var_eta)
+            # the boxes' noise against the model's, as for the range (second differences)
+            i_s = np.flatnonzero(ok)
+            self._second_diff(self._eta_hist[:n].reshape(-1, 2), self._f_hist_s[:n].reshape(-1, 2),
+                              self._lam_s[:n].reshape(-1), i_s, s0[i_s] / sizes[i_s],
+                              (s0[i_s] / sizes[i_s] * cfg.box_width_std_px / sizes[i_s]) ** 2,
+                              frame_index, dt)
             n_scale[r_s] += 1
         self._t_meas[:n][good] = timestamp_s
 
@@ -569,6 +635,11 @@ class MotionEstimator:
         m_rr = np.where((n_r >= cfg.min_updates) & fresh_r, 1.0, np.nan)
         xr = self._range.x[:n]
         dr = np.abs(np.diagonal(self._range.P[:n], axis1=1, axis2=2))  # (n, 3) variances
+        # the measured noise is reported (noise_scale), the variances stay the model's: scaled by
+        # lambda, a real lead deceleration of 2 m/s^2 at 20 m reads insignificant under 5 % box
+        # jitter and the brake came too late (measured); the gain stays the model's too (a
+        # filter that smoothed more saw a lead that brakes later)
+        lam = self._lam_r[:n]
         sd = np.sqrt(dr[:, 0::2])
         r = xr[:, 0] * m_r
         r_std = sd[:, 0] * m_r
@@ -588,6 +659,10 @@ class MotionEstimator:
         xs = self._scale.x[:2 * n].reshape(n, 2, 2).transpose(1, 0, 2)
         ds = np.abs(np.diagonal(self._scale.P[:2 * n], axis1=1, axis2=2)).reshape(n, 2, 2) \
             .transpose(1, 0, 2)
+        # the scale filters' lambda says how noisy the boxes are (the persistence it asks of a
+        # decision, vcas.risk step 7c); their stds stay the model's: the closing rate's margin
+        # rho - sigma (vcas.risk step 3) would otherwise brake late where the boxes are noisy
+        lam_s = self._lam_s[:n].T  # (2, n)
         eta = np.maximum(xs[..., 0], 1e-3)
         np.multiply(-xs[..., 1] / eta, m_s, out=vals[1:])
         var[1:] = ds[..., 1] / eta ** 2 + xs[..., 1] ** 2 * ds[..., 0] / eta ** 4
@@ -613,7 +688,7 @@ class MotionEstimator:
         return MotionEstimates._of_own_arrays(
             ids.copy(), self._speed_last[:n].copy(), rel, r, r_std, self._lateral[:n].copy(),
             vc_ac[:, 0].copy(), vc_ac[:, 1].copy(), ac_std, rates[0], np.sqrt(inv[0]),
-            ttc[0], ttc[1], ttc[2])
+            ttc[0], ttc[1], ttc[2], np.maximum(lam, np.max(lam_s, axis=0)))
 
 
 _J2 = np.arange(2)

@@ -118,18 +118,48 @@ Scorer ``ttc`` (default): last-moment braking and a forward collision warning
        own braking; neither may release the brake at once.
     8. Temporal: rise debounce c_deb(t) = min of the last debounce_frames raw values (a single
        noisy frame cannot brake), release rate limit c(t) >= c(t-1) - release_rate_per_s * dt.
+    7c. Persistence scaled by the measured noise: vcas.motion measures per track how noisy its
+       boxes are against the model, lambda = mean(d2^2) / (6 R_model) with d2 = z_k - 2 z_k-1
+       + z_k-2 the second difference of three range (or box-scale) measurements in consecutive
+       frames (white noise of variance R gives 6 R; a lead braking at 6 m/s^2 adds a_c dt^2 =
+       7 mm at 30 fps, so a manoeuvre does not read as noise, as the filters' innovations
+       would); lambda = max over the track's three filters, clipped to >= 1. The track's TTB
+       (step 6, before 6b/7b) is the median over its last N frames of the TTB each predicts
+       for now (TTB falls 1:1 with time)::
+
+           TTB_7c(t) = median_{j < N} (TTB(t_j) - (t - t_j)),   no prediction = +inf
+           N = min(2 ceil(k (sqrt(lambda) - 1)) + 1, ttb_median_max_frames),  k = ttb_median_frames_per_sigma
+
+       so N = 1 (the raw TTB) at the modelled noise, and a dip must last (N + 1) / 2 frames
+       (5 at most: 0.17 s) to count; a steady fall is not delayed. A closing acceleration of a
+       few frames under noise (CCRm 30 km/h with 5 % box jitter: 3..11 m/s^2 for 0.4 s at 5..7 m)
+       stops braking 1-2 s early. The near zone's entry (6b) keeps the earlier of this and the
+       near_entry_quantile (0.25) of the window: it is kept to the end, and a late one is a
+       collision at 10 km/h. The stds the filters report stay the model's (scaled by lambda, a
+       real 2 m/s^2 deceleration at 20 m read insignificant under noise and the brake came too
+       late: a collision, measured).
     9. Forward collision warning (``RiskAssessment.warning``, its own output): raw when a
        candidate with w_ov >= fcw_min_overlap_weight has TTB <= fcw_lead_s, its TTB computed with
-       a_c only where significant (see below; no memory), and its lateral
+       a_c only where significant (see below; no memory; its own median, step 7c, over its own
+       raw TTBs), and its lateral
        position |y| <= ego_width_m / 2 + corridor_margin_m + fcw_target_half_width_m (a car
        passed in the next lane covers the near corridor in the image) (the time a driver
        needs, 1.2 s, plus partial_lead_s and a margin before the first brake request) and
-       TTC_eff <= ttc_warn_s. Its evidence is stricter than the brake's (a driver warned by noise
-       learns to ignore the warning): a_c counts only from z >= fcw_accel_min_sigma (2), and
+       TTC_eff <= ttc_warn_s. Its evidence counts the measured noise (a driver warned by noise
+       learns to ignore the warning): a_c counts only from z >= fcw_accel_min_sigma * sqrt(lambda)
+       (1 sigma of the measured noise, lambda of step 7c), and
        only a track that was a candidate fcw_min_track_frames (10) frames in a row can warn (a
        young track's rate is its first noisy guess). On after fcw_debounce_frames raw frames in a row, or at once while
        the confidence is >= brake_confidence (a brake request always warns); off once neither
        has held for fcw_hold_s.
+    9b. Headway (time gap) warning, with the ego's speed v_e >= fcw_headway_min_speed_mps
+       (30 km/h): h = r / v_e; raw warning (the same in-path and track-age rules as step 9)
+       once h < fcw_headway_s (1 s) has held fcw_headway_frames (10) frames in a row. A lead
+       that brakes from a short gap leaves less than a driver's reaction time after its
+       deceleration can be seen at all (CCRb 12 m / -6 m/s^2 at 50 km/h: the last moment is
+       1.18 s after it starts to brake, the range filter sees it 0.6 s later), so only a
+       warning before it brakes can lead the brake by 1.2 s there: the tailgating warning of
+       production forward-collision cameras. Following at 2 s (fa-following-2s) never warns.
     No candidate / not closing -> confidence 0, no warning, valid True. Every step is monotone: a
     smaller range, a larger closing speed or acceleration never raises TTB nor lowers the
     confidence.
@@ -157,10 +187,13 @@ __all__ = [
     "TrackInfo",
     "TtcScorer",
     "brake_confidence_of_ttb",
+    "headway_s",
     "make_scorer",
+    "persistent_ttb_s",
     "required_decel_now_mps2",
     "time_to_brake_lead_stops_s",
     "time_to_brake_s",
+    "ttb_median_frames",
 ]
 
 
@@ -205,13 +238,26 @@ class RiskConfig:
     # lane, cut by the tile edge, can cover the near corridor in the image)
     fcw_target_half_width_m: float = 0.45
     fcw_debounce_frames: int = 2  # raw warning frames in a row before it shows
-    # the warning counts a closing acceleration from this many std (a 1-std estimate is noise
-    # one frame in six; a driver warned by noise learns to ignore the warning)
-    fcw_accel_min_sigma: float = 2.0
+    # the warning counts a closing acceleration from this many std, the std times sqrt(lambda),
+    # the measured noise (vcas.motion): a driver warned by noise learns to ignore the warning
+    # (2 model stds were needed before the noise was measured; 1 misses less of a real lead
+    # deceleration: CCRb 40 m / -6 m/s^2 warns 1.57 s before the brake, was 0.8 s)
+    fcw_accel_min_sigma: float = 1.0
     # ... and only from a track scored this many frames in a row (a young track's closing rate
     # is its first noisy guess; 10 frames = 0.33 s at 30 fps)
     fcw_min_track_frames: int = 10
     fcw_hold_s: float = 1.0  # the warning stays this long after its last cause
+    # step 9b: headway (time gap r / v_e) warning, with the ego speed known, above this speed
+    fcw_headway_s: float = 1.0  # warn at a time gap below this (s) ...
+    fcw_headway_frames: int = 10  # ... held this many frames in a row ...
+    fcw_headway_min_speed_mps: float = 8.34  # ... at an ego speed of at least this (30 km/h)
+    # step 7c: a track's TTB is the median of its last N dead-reckoned TTBs, N odd, growing
+    # with the range filter's measured noise lambda: N = 2 ceil(k (sqrt(lambda) - 1)) + 1
+    ttb_median_frames_per_sigma: float = 3.0  # k
+    ttb_median_max_frames: int = 9  # N at most (a real step of TTB waits (N + 1) / 2 frames)
+    # step 6b with 7c: the near zone's entry TTB is this quantile of the window (not its median:
+    # it is kept to the end, and a late one is a collision at low speed)
+    near_entry_quantile: float = 0.25
     closing_accel_min_sigma: float = 0.3  # a_c counts from this many std ...
     closing_accel_full_sigma: float = 1.0  # ... fully from this many (linear between)
     closing_accel_release_mps3: float = 2.0  # a_eff seen falls at most this fast (step 2b)
@@ -249,6 +295,8 @@ class RiskConfig:
         if not 0 < self.partial_lead_s < self.fcw_lead_s:
             raise ValueError("need 0 < partial_lead_s < fcw_lead_s, got "
                              f"{self.partial_lead_s}, {self.fcw_lead_s}")
+        if not 0 <= self.near_entry_quantile <= 0.5:
+            raise ValueError("near_entry_quantile must lie in [0, 0.5]")
         if not 0 <= self.closing_accel_min_sigma < self.closing_accel_full_sigma:
             raise ValueError("need 0 <= closing_accel_min_sigma < closing_accel_full_sigma")
         if self.fcw_accel_min_sigma < 0:
@@ -263,11 +311,13 @@ class RiskConfig:
         for k in ("decision_delay_s", "brake_dead_time_s", "brake_lag_s", "brake_ramp_s",
                   "standstill_margin_m", "brake_light_decel_mps2", "brake_light_near_m",
                   "rate_sigma_margin", "no_range_brake_margin_s", "fcw_hold_s",
-                  "fcw_target_half_width_m"):
+                  "fcw_target_half_width_m", "fcw_headway_s", "fcw_headway_min_speed_mps",
+                  "ttb_median_frames_per_sigma"):
             if getattr(self, k) < 0:
                 raise ValueError(f"{k} must be >= 0")
         for k, lo in (("max_coast_frames", 0), ("debounce_frames", 1), ("fcw_debounce_frames", 1),
-                      ("fcw_min_track_frames", 1)):
+                      ("fcw_min_track_frames", 1), ("fcw_headway_frames", 1),
+                      ("ttb_median_max_frames", 1)):
             if isinstance(getattr(self, k), bool) or not isinstance(getattr(self, k), int) \
                     or getattr(self, k) < lo:
                 raise ValueError(f"{k} must be an integer >= {lo}")
@@ -291,7 +341,7 @@ _INF = math.inf
 _TI_SIGNED = ("speed_kmh", "rel_accel", "closing_speed_mps", "lateral_m", "closing_accel_mps2",
               "rate_per_s", "range_m")
 _TI_NONNEG = ("ttc_s", "ttc_scale_s", "ttc_range_s", "closing_accel_std_mps2", "range_std_m",
-              "rate_std_per_s")
+              "rate_std_per_s", "noise_scale")
 
 
 @dataclass(frozen=True, slots=True)
@@ -318,6 +368,8 @@ class TrackInfo:
     time_since_update: int = 0  # frames the track has been coasting
     rate_per_s: float | None = None  # fused closing rate rho = 1 / TTC (+ closing)
     rate_std_per_s: float | None = None
+    # the range filter's measured / modelled noise (vcas.motion, lambda >= 1; None: unknown = 1)
+    noise_scale: float | None = None
     # what the track is (vcas.types.DETECTION_ROLES); RiskConfig.target_roles can be targets
     role: str = "vehicle"
 
@@ -330,7 +382,7 @@ class TrackInfo:
                 for k in _TI_SIGNED:
                     _opt(getattr(self, k), k)
         for v in (self.ttc_s, self.ttc_scale_s, self.ttc_range_s, self.closing_accel_std_mps2,
-                  self.range_std_m, self.rate_std_per_s):
+                  self.range_std_m, self.rate_std_per_s, self.noise_scale):
             if v is not None and not (type(v) is float and 0.0 <= v < _INF):
                 for k in _TI_NONNEG:
                     _opt(getattr(self, k), k, 0.0)
@@ -492,6 +544,43 @@ def time_to_brake_lead_stops_s(range_m: float, closing_speed_mps: float, lead_de
     return s - T if t_rel >= t_lead else None
 
 
+def ttb_median_frames(noise_scale: float | None, config: RiskConfig = RiskConfig()) -> int:
+    """Step 7c: the number N (odd, 1..ttb_median_max_frames) of frames whose dead-reckoned TTBs
+    a track's TTB is the median of, from the range filter's noise scale lambda (None: 1):
+    N = 2 ceil(k (sqrt(lambda) - 1)) + 1; 1 (no filter) at or below the modelled noise."""
+    cfg = config
+    lam = 1.0 if noise_scale is None or not noise_scale > 1.0 else float(noise_scale)
+    x = cfg.ttb_median_frames_per_sigma * (math.sqrt(min(lam, 1e6)) - 1.0)
+    n = 2 * math.ceil(x - 1e-9) + 1
+    top = cfg.ttb_median_max_frames if cfg.ttb_median_max_frames % 2 else cfg.ttb_median_max_frames - 1
+    return max(1, min(n, top))
+
+
+def persistent_ttb_s(history: Iterable[tuple[float | None, float]], t_s: float,
+                     n_frames: int, quantile: float = 0.5) -> float | None:
+    """Step 7c: the median over the last ``n_frames`` entries (TTB_j, t_j) of ``history``
+    (oldest first) of TTB_j - (t_s - t_j), the TTB each frame predicts for now (TTB falls 1:1
+    with time while the motion holds); None (no collision predicted) counts as +inf. With fewer
+    entries, the median of those (the upper one of an even count). None when that is +inf.
+    ``quantile``: another order statistic, the sorted value at index round(q (n - 1)) (0: the
+    smallest; the near zone's entry takes near_entry_quantile, step 6b)."""
+    h = list(history)[-n_frames:] if n_frames > 0 else []
+    if not h:
+        return None
+    vals = sorted(_INF if v is None else v - (t_s - tj) for v, tj in h)
+    m = vals[min(len(vals) - 1, max(0, int(quantile * (len(vals) - 1) + 0.5)))]
+    return None if m == _INF else m
+
+
+def headway_s(range_m: float | None, ego_speed_mps: float | None,
+              config: RiskConfig = RiskConfig()) -> float | None:
+    """Step 9b: the time gap r / v_e (s) to an object ahead; None without a range or an ego
+    speed, or below fcw_headway_min_speed_mps (no headway warning in slow traffic)."""
+    if range_m is None or ego_speed_mps is None or not ego_speed_mps >= config.fcw_headway_min_speed_mps:
+        return None
+    return max(0.0, range_m) / ego_speed_mps
+
+
 def brake_confidence_of_ttb(ttb_s: float | None, config: RiskConfig = RiskConfig()) -> float:
     """Step 7 of the ttc scorer: piecewise linear, non-increasing in TTB; None/NaN -> 0."""
     cfg = config
@@ -600,6 +689,8 @@ class TtcScorer(RiskScorer):
         self._near: dict[int, tuple[float, float]] = {}  # track -> (TTB, time) at entry, step 6b
         self._age: dict[int, int] = {}  # track -> frames in a row as a candidate (step 9)
         self._fcw_until: float | None = None  # the warning shows until this time
+        self._hist: dict[int, tuple[deque, deque]] = {}  # track -> raw TTBs (brake, warning) 7c
+        self._hw_run: dict[int, int] = {}  # track -> frames in a row below the headway (9b)
 
     @staticmethod
     def _ttc(r, rho, vc_fallback, a_eff, cv=True):
@@ -641,11 +732,13 @@ class TtcScorer(RiskScorer):
         return None if ttb == math.inf else ttb
 
     def evaluate(self, info: TrackInfo, a_floor_mps2: float = 0.0, ttb_cap_s: float | None = None,
-                 near_ttb_s: float | None = None) -> tuple[float, float | None, RiskReason, dict]:
+                 near_ttb_s: float | None = None, history: tuple | None = None
+                 ) -> tuple[float, float | None, RiskReason, dict]:
         """Steps 1-7 for one candidate: (confidence, TTC_eff reported, reason, details). The
         decisions use the conservative closing rate (``details["ttb_s"]``, the time to brake),
         the reported TTC is the best estimate (no sigma margin), both with the closing
-        acceleration."""
+        acceleration. ``history``: (t_s, brake TTB deque, warning TTB deque) of the track,
+        step 7c (the raw TTBs of this frame are appended); None: no persistence (raw TTB)."""
         cfg = self.config
         w_ov = min(1.0, info.corridor_overlap / cfg.corridor_full_overlap) ** 2
         a_meas = info.closing_accel_mps2
@@ -661,7 +754,11 @@ class TtcScorer(RiskScorer):
             lo, hi = cfg.closing_accel_min_sigma, cfg.closing_accel_full_sigma
             a_eff = a_meas * min(1.0, max(0.0, (z - lo) / (hi - lo)))
             a_rep = a_meas if z >= hi else 0.0
-            a_fcw = a_meas if z >= cfg.fcw_accel_min_sigma else 0.0
+            # the warning's significance counts the measured noise (step 9): sigma times
+            # sqrt(lambda) (a warning from noise is its failure mode; the brake keeps the model's
+            # sigma: it must not come late for a lead that brakes for real)
+            lam = info.noise_scale if info.noise_scale is not None and info.noise_scale > 1 else 1.0
+            a_fcw = a_meas if z >= cfg.fcw_accel_min_sigma * math.sqrt(lam) else 0.0
         a_from_light = info.brake_light == "on" and cfg.brake_light_decel_mps2 > a_eff
         if a_from_light:
             a_eff = cfg.brake_light_decel_mps2
@@ -680,6 +777,9 @@ class TtcScorer(RiskScorer):
         if ttb_cap_s is None and near_ttb_s is None and a_eff <= 0 and (rho_best is None or rho_best <= 0) and not (
                 rho_best is None and r is not None and (info.closing_speed_mps or 0.0) > 0):
             # not closing and not closing faster: no collision predicted (the common case)
+            if history is not None:
+                history[1].append((None, history[0]))
+                history[2].append((None, history[0]))
             return 0.0, None, RiskReason.NONE, {"a_eff_mps2": a_eff, "overlap_weight": w_ov,
                                                 "brake_light_prior": a_from_light, "ttb_s": None,
                                                 "ttb_fcw_s": None}
@@ -687,17 +787,38 @@ class TtcScorer(RiskScorer):
             info.rate_std_per_s or 0.0 if info.rate_per_s is not None else 0.0)
         ttc, ttc_cv, vc = self._ttc(r, rho, info.closing_speed_mps, a_eff)
         ttc_best = self._ttc(r, rho_best, info.closing_speed_mps, a_rep, False)[0]
-        ttb = self._ttb(r, vc, a_eff, ttc)
+        ttb = ttb_raw = self._ttb(r, vc, a_eff, ttc)
+        n_med = 1
+        if history is not None:  # step 7c: a dip must persist for half the window
+            n_med = ttb_median_frames(info.noise_scale, cfg)
+            history[1].append((ttb, history[0]))
+            ttb = persistent_ttb_s(history[1], history[0], n_med)
         if ttb_cap_s is not None and (ttb is None or ttb > ttb_cap_s):
             ttb = ttb_cap_s  # step 7b: held while a threat is shown
         near_entry = (near_ttb_s is None and ttb is not None and r is not None and vc is not None
                       and vc > 0 and r <= cfg.near_range_m)
+        if near_entry and history is not None and n_med > 1:
+            # the entry's TTB is kept to the end: the earliest of the window (a late one is a
+            # collision at low speed, where the last moment lies in the blind zone)
+            low = persistent_ttb_s(history[1], history[0], n_med, cfg.near_entry_quantile)
+            ttb = ttb if low is None else min(ttb, low)
         if near_ttb_s is not None:
             ttb = near_ttb_s  # step 6b: blind near zone, dead-reckoned from the entry
         # the warning (step 9) counts only a significant closing acceleration: a driver warned
         # by noise learns to ignore the warning
-        ttb_fcw = ttb if a_fcw >= a_eff or near_ttb_s is not None else self._ttb(
-            r, vc, a_fcw, self._ttc(r, rho, info.closing_speed_mps, a_fcw, False)[0])
+        if near_ttb_s is not None:
+            ttb_fcw = ttb  # dead-reckoned: the brake's
+        else:
+            # its own raw TTB (with a_fcw) and its own median (step 7c): the brake's history
+            # holds TTBs from accelerations the warning does not count
+            fcw_raw = ttb_raw if a_fcw >= a_eff else self._ttb(
+                r, vc, a_fcw, self._ttc(r, rho, info.closing_speed_mps, a_fcw, False)[0])
+            ttb_fcw = fcw_raw
+            if history is not None:
+                history[2].append((fcw_raw, history[0]))
+                ttb_fcw = persistent_ttb_s(history[2], history[0], n_med)
+            if ttb_cap_s is not None and ttb is not None and (ttb_fcw is None or ttb_fcw > ttb):
+                ttb_fcw = ttb  # held threat (step 7b): the warning holds with it
         c = w_ov * brake_confidence_of_ttb(ttb, cfg)
         a_req = None
         if r is not None and vc is not None:
@@ -709,6 +830,7 @@ class TtcScorer(RiskScorer):
         reason = RiskReason.NONE if c <= 0 else (
             RiskReason.CLOSING_ACCEL if accel_matters else RiskReason.TTC)
         details = {"a_eff_mps2": a_eff, "a_req_mps2": a_req, "ttb_s": ttb, "ttb_fcw_s": ttb_fcw,
+                   "ttb_raw_s": ttb_raw, "ttb_median_frames": n_med,
                    "near_entry": near_entry, "near": near_ttb_s is not None,
                    "overlap_weight": w_ov, "brake_light_prior": a_from_light,
                    "ttc_conservative_s": ttc}
@@ -725,7 +847,7 @@ class TtcScorer(RiskScorer):
     def _assess(self, cands, t, k):
         cfg = self.config
         best = (0.0, None, RiskReason.NONE, {}, None)
-        fcw_raw, fcw_ttb = False, None
+        fcw_raw, fcw_ttb, headway = False, None, None
         mem, rate = self._a_mem, cfg.closing_accel_release_mps3
         fcw_lateral_m = cfg.ego_width_m / 2 + cfg.corridor_margin_m + cfg.fcw_target_half_width_m
         for info in cands:
@@ -737,7 +859,11 @@ class TtcScorer(RiskScorer):
             cap = None if held is None else held[0] + (cfg.ttb_rise_per_s - 1.0) * max(0.0, t - held[1])
             near = self._near.get(info.track_id)
             near_ttb = None if near is None else near[0] - max(0.0, t - near[1])
-            c, ttc, reason, det = self.evaluate(info, floor, cap, near_ttb)
+            hist = self._hist.get(info.track_id)
+            if hist is None:
+                m = cfg.ttb_median_max_frames
+                hist = self._hist[info.track_id] = (deque(maxlen=m), deque(maxlen=m))
+            c, ttc, reason, det = self.evaluate(info, floor, cap, near_ttb, (t, *hist))
             mem[info.track_id] = (det["a_eff_mps2"], t)
             if det.get("near_entry"):
                 self._near[info.track_id] = (det["ttb_s"], t)
@@ -747,11 +873,19 @@ class TtcScorer(RiskScorer):
                 self._ttb_mem.pop(info.track_id, None)
             age = self._age[info.track_id] = self._age.get(info.track_id, 0) + 1
             ttb = det.get("ttb_fcw_s")
-            if ttb is not None and ttb <= cfg.fcw_lead_s and age >= cfg.fcw_min_track_frames \
-                    and det["overlap_weight"] >= cfg.fcw_min_overlap_weight \
-                    and (info.lateral_m is None or abs(info.lateral_m) <= fcw_lateral_m):
+            in_path = age >= cfg.fcw_min_track_frames \
+                and det["overlap_weight"] >= cfg.fcw_min_overlap_weight \
+                and (info.lateral_m is None or abs(info.lateral_m) <= fcw_lateral_m)
+            if ttb is not None and ttb <= cfg.fcw_lead_s and in_path:
                 fcw_raw = True
                 fcw_ttb = ttb if fcw_ttb is None else min(fcw_ttb, ttb)
+            # 9b. headway: the time gap r / v_e below fcw_headway_s, fcw_headway_frames in a row
+            gap = headway_s(info.range_m, self._ego_v, cfg)
+            run = self._hw_run[info.track_id] = \
+                self._hw_run.get(info.track_id, 0) + 1 if gap is not None and gap < cfg.fcw_headway_s else 0
+            if run >= cfg.fcw_headway_frames and in_path:
+                fcw_raw = True
+                headway = gap if headway is None else min(headway, gap)
             if c > best[0] or (c == best[0] and c > 0 and ttc is not None
                                and (best[1] is None or ttc < best[1])):
                 best = (c, ttc, reason, det, info)
@@ -761,6 +895,8 @@ class TtcScorer(RiskScorer):
             self._ttb_mem.pop(tid, None)
             self._near.pop(tid, None)
             self._age.pop(tid, None)
+            self._hist.pop(tid, None)
+            self._hw_run.pop(tid, None)
         # 8. temporal: rise debounce + release rate limit
         self._raw.append(c_raw)
         c_deb = min(self._raw) if len(self._raw) == self._raw.maxlen else 0.0
@@ -774,8 +910,9 @@ class TtcScorer(RiskScorer):
             return RiskAssessment(0.0, None if tgt is None else ttc,
                                   None if tgt is None else tgt.track_id, RiskReason.NONE, True, t,
                                   k, self.name, {"candidates": len(cands), "raw": c_raw,
-                                                 "fcw_ttb_s": fcw_ttb}, warning)
-        det = dict(det, candidates=len(cands), raw=c_raw, fcw_ttb_s=fcw_ttb)
+                                                 "fcw_ttb_s": fcw_ttb, "headway_s": headway},
+                                  warning)
+        det = dict(det, candidates=len(cands), raw=c_raw, fcw_ttb_s=fcw_ttb, headway_s=headway)
         if c > c_deb + 1e-12 and self._held[0] is not None:
             # held up by the release limit: report what the confidence still stands for, with
             # that target's TTC of this frame (None once it is gone)

@@ -131,9 +131,9 @@ Scorer ``ttc`` (default): last-moment braking and a forward collision warning
            N = min(2 ceil(k (sqrt(lambda) - 1)) + 1, ttb_median_max_frames),  k = ttb_median_frames_per_sigma
 
        so N = 1 (the raw TTB) at the modelled noise, and a dip must last (N + 1) / 2 frames
-       (5 at most: 0.17 s) to count; a steady fall is not delayed. A closing acceleration of a
-       few frames under noise (CCRm 30 km/h with 5 % box jitter: 3..11 m/s^2 for 0.4 s at 5..7 m)
-       stops braking 1-2 s early. The near zone's entry (6b) keeps the earlier of this and the
+       (5 at most: 0.17 s) to count; a steady fall is not delayed. (CCRm 30 km/h with 5 % box
+       jitter: the closing acceleration read 3..11 m/s^2 for 0.4 s at 5..7 m and the brake came
+       2.0 s before the limit; with the median 1.1 s. A longer window braked too late at 10 km/h.) The near zone's entry (6b) keeps the earlier of this and the
        near_entry_quantile (0.25) of the window: it is kept to the end, and a late one is a
        collision at 10 km/h. The stds the filters report stay the model's (scaled by lambda, a
        real 2 m/s^2 deceleration at 20 m read insignificant under noise and the brake came too
@@ -241,7 +241,7 @@ class RiskConfig:
     # the warning counts a closing acceleration from this many std, the std times sqrt(lambda),
     # the measured noise (vcas.motion): a driver warned by noise learns to ignore the warning
     # (2 model stds were needed before the noise was measured; 1 misses less of a real lead
-    # deceleration: CCRb 40 m / -6 m/s^2 warns 1.57 s before the brake, was 0.8 s)
+    # deceleration: CCRb 40 m / -6 m/s^2 warns 1.53 s before the brake, was 0.8 s)
     fcw_accel_min_sigma: float = 1.0
     # ... and only from a track scored this many frames in a row (a young track's closing rate
     # is its first noisy guess; 10 frames = 0.33 s at 30 fps)

@@ -13,8 +13,10 @@ from hypothesis import strategies as st
 
 from vcas.geometry import default_rig, rear_box_px
 from vcas.motion import MotionConfig, MotionEstimator
+from collections import deque
+
 from vcas.risk import (RiskConfig, TrackInfo, TtcScorer, headway_s, persistent_ttb_s,
-                       ttb_median_frames)
+                       ttb_median_frames, ttb_median_frames_in_span)
 
 CFG = RiskConfig()
 RIG = default_rig()
@@ -145,6 +147,42 @@ def test_noise_asks_a_closing_acceleration_to_persist():
     # lambda = 25: N = 2 ceil(12) + 1 = 25, capped at 9: 5 frames are needed
     assert max(spike_run(25.0, 4)) == 0.0
     assert max(spike_run(25.0, 5)) > 0.5
+
+
+@pytest.mark.parametrize("dt, n, want", [
+    (1 / 30, 9, 9), (1 / 30, 7, 7), (1 / 15, 9, 5), (1 / 15, 3, 3), (1 / 10, 9, 3),
+    (1 / 5, 9, 1), (1 / 30, 1, 1),
+])
+def test_the_window_spans_at_most_8_frame_intervals_of_30_fps(dt, n, want):
+    """A real step of TTB never waits longer at a lower frame rate than at 30 fps."""
+    assert ttb_median_frames_in_span(falling(2.0, 9) if dt == DT else
+                                     [(2.0 - j * dt, j * dt) for j in range(9)], n) == want
+
+
+def test_the_span_is_read_from_the_median_frame_interval():
+    h = [(2.0, t) for t in (0.0, DT, 2 * DT, 4 * DT, 5 * DT, 6 * DT)]  # one frame missing
+    assert ttb_median_frames_in_span(h, 9) == 9
+    assert ttb_median_frames_in_span(h[:1], 9) == 9  # one entry: no interval known yet
+    assert ttb_median_frames_in_span(h, 9, replace(CFG, ttb_median_max_span_s=0.0)) == 1
+
+
+def near_car(r=3.0):
+    return TrackInfo(1, 1, range_m=r, closing_speed_mps=6.0, rate_per_s=6.0 / r,
+                     rate_std_per_s=0.0, ttc_s=r / 6.0, in_corridor=True, corridor_overlap=1.0,
+                     lateral_m=0.0, closing_accel_mps2=0.0, closing_accel_std_mps2=0.5,
+                     noise_scale=25.0)
+
+
+@pytest.mark.parametrize("braking", [False, True])
+def test_persistence_delays_the_start_of_a_brake_never_its_escalation(braking):
+    raw = TtcScorer(CFG).evaluate(near_car())[3]["ttb_s"]
+    s = TtcScorer(CFG)
+    s._last_c = 1.0 if braking else 0.0
+    t = 8 * DT
+    hist = (t, deque([(raw + 1.0 + (t - j * DT), j * DT) for j in range(8)], maxlen=9),
+            deque(maxlen=9))  # 8 frames that saw 1 s more time to brake
+    ttb = s.evaluate(near_car(), 0.0, None, None, hist)[3]["ttb_s"]
+    assert ttb == pytest.approx(raw if braking else raw + 1.0)
 
 
 # -- step 9b: the headway warning ----------------------------------------------------------------

@@ -131,14 +131,18 @@ Scorer ``ttc`` (default): last-moment braking and a forward collision warning
        for now (TTB falls 1:1 with time)::
 
            TTB_7c(t) = median_{j < N} (TTB(t_j) - (t - t_j)),   no prediction = +inf
-           N = min(2 ceil(k (sqrt(lambda) - 1)) + 1, ttb_median_max_frames),  k = ttb_median_frames_per_sigma
+           N = min(2 ceil(k (sqrt(lambda) - 1)) + 1, ttb_median_max_frames, 1 + span / dt),
+           k = ttb_median_frames_per_sigma, span = ttb_median_max_span_s (8/30 s), N odd
 
        so N = 1 (the raw TTB) at the modelled noise, and a dip must last (N + 1) / 2 frames
        (5 at most: 0.17 s) to count; a steady fall is not delayed. (CCRm 30 km/h with 5 % box
        jitter: the closing acceleration read 3..11 m/s^2 for 0.4 s at 5..7 m and the brake came
        2.0 s before the limit; with the median 1.1 s. A longer window braked too late at 10 km/h.) The near zone's entry (6b) keeps the earlier of this and the
        near_entry_quantile (0.25) of the window: it is kept to the end, and a late one is a
-       collision at 10 km/h. The stds the filters report stay the model's (scaled by lambda, a
+       collision at 10 km/h. The window spans at most ttb_median_max_span_s (8/30 s) at the
+       track's median frame interval (5 frames at 15 fps), and it guards only the start of a
+       brake: once braking (c(t-1) >= brake_confidence) TTB_7c = min(TTB_7c, TTB(t)), so the
+       escalation PARTIAL -> FULL is not delayed. The stds the filters report stay the model's (scaled by lambda, a
        real 2 m/s^2 deceleration at 20 m read insignificant under noise and the brake came too
        late: a collision, measured).
     9. Forward collision warning (``RiskAssessment.warning``, its own output): raw when a
@@ -258,6 +262,9 @@ class RiskConfig:
     # with the range filter's measured noise lambda: N = 2 ceil(k (sqrt(lambda) - 1)) + 1
     ttb_median_frames_per_sigma: float = 3.0  # k
     ttb_median_max_frames: int = 9  # N at most (a real step of TTB waits (N + 1) / 2 frames)
+    # ... and the window spans at most this long (8 frame intervals at 30 fps): at a lower frame
+    # rate it holds fewer frames, so a real step of TTB never waits longer than at 30 fps
+    ttb_median_max_span_s: float = 8.0 / 30.0
     # step 6b with 7c: the near zone's entry TTB is this quantile of the window (not its median:
     # it is kept to the end, and a late one is a collision at low speed)
     near_entry_quantile: float = 0.25
@@ -315,7 +322,7 @@ class RiskConfig:
                   "standstill_margin_m", "brake_light_decel_mps2", "brake_light_near_m",
                   "rate_sigma_margin", "no_range_brake_margin_s", "fcw_hold_s",
                   "fcw_target_half_width_m", "fcw_headway_s", "fcw_headway_min_speed_mps",
-                  "ttb_median_frames_per_sigma"):
+                  "ttb_median_frames_per_sigma", "ttb_median_max_span_s"):
             if getattr(self, k) < 0:
                 raise ValueError(f"{k} must be >= 0")
         for k, lo in (("max_coast_frames", 0), ("debounce_frames", 1), ("fcw_debounce_frames", 1),
@@ -559,6 +566,22 @@ def ttb_median_frames(noise_scale: float | None, config: RiskConfig = RiskConfig
     return max(1, min(n, top))
 
 
+def ttb_median_frames_in_span(history: Iterable[tuple[float | None, float]], n_frames: int,
+                              config: RiskConfig = RiskConfig()) -> int:
+    """Step 7c: ``n_frames`` capped so that the window spans at most ``ttb_median_max_span_s``
+    at the track's frame interval (the median interval of its recent entries (TTB_j, t_j)):
+    N <= 1 + span / dt, odd. At 30 fps the 9 frames of the cap span 8/30 s, at 15 fps 5 frames
+    the same time."""
+    ts = [tj for _, tj in list(history)[-max(2, min(n_frames, 9)):]]
+    dts = sorted(b - a for a, b in zip(ts, ts[1:]) if b > a)
+    if n_frames <= 1 or not dts:
+        return max(1, n_frames)
+    dt = dts[(len(dts) - 1) // 2]
+    cap = 1 + int(config.ttb_median_max_span_s / dt + 1e-6)
+    cap = cap if cap % 2 else cap - 1
+    return max(1, min(n_frames, cap))
+
+
 def persistent_ttb_s(history: Iterable[tuple[float | None, float]], t_s: float,
                      n_frames: int, quantile: float = 0.5) -> float | None:
     """Step 7c: the median over the last ``n_frames`` entries (TTB_j, t_j) of ``history``
@@ -793,9 +816,14 @@ class TtcScorer(RiskScorer):
         ttb = ttb_raw = self._ttb(r, vc, a_eff, ttc)
         n_med = 1
         if history is not None:  # step 7c: a dip must persist for half the window
-            n_med = ttb_median_frames(info.noise_scale, cfg)
             history[1].append((ttb, history[0]))
+            n_med = ttb_median_frames_in_span(
+                history[1], ttb_median_frames(info.noise_scale, cfg), cfg)
             ttb = persistent_ttb_s(history[1], history[0], n_med)
+            if self._last_c >= cfg.brake_confidence and ttb_raw is not None:
+                # already braking: the persistence guards the start of a brake against a dip
+                # of noise, never its escalation (PARTIAL -> FULL waits for nothing)
+                ttb = ttb_raw if ttb is None else min(ttb, ttb_raw)
         if ttb_cap_s is not None and (ttb is None or ttb > ttb_cap_s):
             ttb = ttb_cap_s  # step 7b: held while a threat is shown
         near_entry = (near_ttb_s is None and ttb is not None and r is not None and vc is not None

@@ -572,7 +572,7 @@ def ttb_median_frames_in_span(history: Iterable[tuple[float | None, float]], n_f
     at the track's frame interval (the median interval of its recent entries (TTB_j, t_j)):
     N <= 1 + span / dt, odd. At 30 fps the 9 frames of the cap span 8/30 s, at 15 fps 5 frames
     the same time."""
-    ts = [tj for _, tj in list(history)[-max(2, min(n_frames, 9)):]]
+    ts = [tj for _, tj in list(history)[-max(2, n_frames):]]
     dts = sorted(b - a for a, b in zip(ts, ts[1:]) if b > a)
     if n_frames <= 1 or not dts:
         return max(1, n_frames)

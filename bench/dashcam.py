@@ -29,6 +29,8 @@ from pathlib import Path
 
 import numpy as np
 
+from hil.detection_quality import iou  # the IoU the HIL reports use (the tracker's iou_matrix)
+
 REPO = Path(__file__).resolve().parents[1]
 SHARED = REPO.parent / "shared"
 VIDEO = SHARED / "data" / "dashcam" / "test_video.mp4"
@@ -42,13 +44,6 @@ CARS = {
 CLIP_FRAMES = 38
 TARGET_DETECTED = 36
 IOU_MATCH = 0.5
-
-
-def iou(a, b) -> float:
-    """IoU of two x1, y1, x2, y2 boxes, by the tracker's own :func:`vcas.track_kalman.iou_matrix`."""
-    from vcas.track_kalman import iou_matrix
-
-    return float(iou_matrix(np.asarray(a, dtype=float), np.asarray(b, dtype=float))[0, 0])
 
 
 def truth(frame: int, size_wh: tuple[int, int], n_frames: int = CLIP_FRAMES) -> dict:

@@ -116,21 +116,25 @@ class RoundTripMonitor:
                 self._echo_seq = None if match is None else prev
                 self.stats["stale_echoes"] += 1
                 self.last_s = None
-                self._sample(None, t_s, f"stale echo: counter {counter} was not sent since the "
-                                        f"previously echoed request")
+                self._sample(None, t_s, counter)
                 return None
             self._echo_seq = match[0]
             rtt = max(0.0, t_s - match[1])
             self.last_s = rtt
             self.stats["max_round_trip_s"] = max(self.stats["max_round_trip_s"], rtt)
-            self._sample(rtt, t_s, f"round trip {rtt * 1000:.1f} ms > {self.max_s * 1000:.1f} ms")
+            self._sample(rtt, t_s, counter)
             return rtt
 
-    def _sample(self, rtt: float | None, t_s: float, why: str) -> None:
-        """Debounce one measurement (None: stale echo, counts as late). Caller holds the lock."""
+    def _sample(self, rtt: float | None, t_s: float, counter: int) -> None:
+        """Debounce one measurement (None: stale echo of ``counter``, counts as late). Caller
+        holds the lock."""
         self.stats["samples"] += 1
         bad = rtt is None or rtt > self.max_s + _EPS_S
         if bad:
+            # the reason is worded only for a late sample (not 100 times a second on time)
+            why = (f"stale echo: counter {counter} was not sent since the previously echoed "
+                   f"request" if rtt is None else
+                   f"round trip {rtt * 1000:.1f} ms > {self.max_s * 1000:.1f} ms")
             self.stats["late_samples"] += 1
             self._bad += 1
             self._good = 0

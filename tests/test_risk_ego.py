@@ -285,7 +285,8 @@ def _warn_frames(cfg, infos_at, n):
 def test_warning_waits_for_a_track_scored_min_frames():
     """A car 10 m ahead closing at 10 m/s (TTB 0.36 s would warn at once): not before the track
     was a candidate fcw_min_track_frames frames in a row (then the debounce)."""
-    cfg = replace(CFG, debounce_frames=100)  # keep the brake (which warns too) out of it
+    # keep the brake (which warns too) out of it
+    cfg = replace(CFG, debounce_frames=100, debounce_max_span_s=100.0)
     ws = _warn_frames(cfg, lambda k: info(range_m=30.0, rate_per_s=12.0 / 30.0,
                                           closing_speed_mps=12.0), 20)
     first = ws.index(True)

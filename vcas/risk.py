@@ -20,7 +20,10 @@ them is never a candidate of either scorer, whatever its motion. The "other" lab
 detector's class filter); ``target_roles = ["vehicle"]`` makes pedestrians display-only too.
 
 Scorer ``paper`` (faithful to the paper)
-    1. Candidates: target-role tracks in the corridor, coasting at most max_coast_frames.
+    1. Candidates: target-role tracks in the corridor, coasting at most max_coast_frames, and
+       at most max_coast_s (1/6 s) at the scorer's median frame interval (2 frames at 15 fps: a
+       car passed in the next lane, coasting 5 frames after it left the image, was scored for
+       1/3 s at 15 fps and braked).
     2. Brake light near: a candidate with its brake light "on" and range <= brake_light_near_m ->
        confidence 1, reason BRAKE_LIGHT_NEAR (emergency, speed estimation skipped).
     3. Otherwise, per candidate with a full Eq. 3 queue: c = clip(a / paper_accel_full_kmh, 0, 1),
@@ -119,8 +122,12 @@ Scorer ``ttc`` (default): last-moment braking and a forward collision warning
        (ttb_rise_per_s - 1) dt. Close ahead the box leaves the image (range and closing speed
        jump for a few frames), and once we brake the threat seems to go away because of our
        own braking; neither may release the brake at once.
-    8. Temporal: rise debounce c_deb(t) = min of the last debounce_frames raw values (a single
-       noisy frame cannot brake), release rate limit c(t) >= c(t-1) - release_rate_per_s * dt.
+    8. Temporal: rise debounce c_deb(t) = min of the last N raw values (a single noisy frame
+       cannot brake), N = min(debounce_frames, max(2, 1 + debounce_max_span_s / dt)) at the
+       scorer's median frame interval dt: 3 frames at 30 fps, 2 at 15 fps, so the debounce
+       delays a rise by the same 2/30 s that decision_delay_s budgets at any frame rate (a
+       frame count delayed FULL by 0.2 s at 15 fps: CCRs 40 km/h collided at 5.3 km/h);
+       release rate limit c(t) >= c(t-1) - release_rate_per_s * dt.
     7c. Persistence scaled by the measured noise: vcas.motion measures per track how noisy its
        boxes are against the model, lambda = mean(d2^2) / (6 R_model) with d2 = z_k - 2 z_k-1
        + z_k-2 the second difference of three range (or box-scale) measurements in consecutive
@@ -194,6 +201,9 @@ __all__ = [
     "TrackInfo",
     "TtcScorer",
     "brake_confidence_of_ttb",
+    "coast_frames_in_span",
+    "debounce_frames_in_span",
+    "frame_interval_s",
     "headway_s",
     "make_scorer",
     "persistent_ttb_s",
@@ -218,7 +228,8 @@ class RiskConfig:
     corridor_max_range_m: float = 60.0
     corridor_min_overlap: float = 0.1  # fraction of the box bottom edge inside: in_corridor
     corridor_full_overlap: float = 0.3  # overlap giving full weight (ttc scorer)
-    max_coast_frames: int = 5  # a track unmatched for longer is not scored
+    max_coast_frames: int = 5  # a track unmatched for longer is not scored ...
+    max_coast_s: float = 5.0 / 30.0  # ... nor one unmatched for longer than this (step 1)
     # detector roles that can be a collision target ("vehicle", "pedestrian"); "other" never is
     target_roles: tuple[str, ...] = ("vehicle", "pedestrian")
     # ttc scorer: last-moment braking (module docstring, steps 4-7)
@@ -273,7 +284,9 @@ class RiskConfig:
     closing_accel_release_mps3: float = 2.0  # a_eff seen falls at most this fast (step 2b)
     rate_sigma_margin: float = 1.0  # closing rate used = rho - this many std (young tracks wait)
     brake_light_decel_mps2: float = 2.0  # assumed closing acceleration behind a lit brake light
-    debounce_frames: int = 3  # rise debounce (frames)
+    debounce_frames: int = 3  # rise debounce: at most this many frames (step 8) ...
+    # ... spanning at most this long (2 frame intervals at 30 fps), and at least 2 frames
+    debounce_max_span_s: float = 2.0 / 30.0
     release_rate_per_s: float = 2.0  # confidence may fall at most this much per second
     # paper scorer
     paper_accel_full_kmh: float = 5.0  # Eq. 3 value (km/h, see vcas.motion) giving confidence 1
@@ -322,7 +335,8 @@ class RiskConfig:
                   "standstill_margin_m", "brake_light_decel_mps2", "brake_light_near_m",
                   "rate_sigma_margin", "no_range_brake_margin_s", "fcw_hold_s",
                   "fcw_target_half_width_m", "fcw_headway_s", "fcw_headway_min_speed_mps",
-                  "ttb_median_frames_per_sigma", "ttb_median_max_span_s"):
+                  "ttb_median_frames_per_sigma", "ttb_median_max_span_s", "debounce_max_span_s",
+                  "max_coast_s"):
             if getattr(self, k) < 0:
                 raise ValueError(f"{k} must be >= 0")
         for k, lo in (("max_coast_frames", 0), ("debounce_frames", 1), ("fcw_debounce_frames", 1),
@@ -582,6 +596,37 @@ def ttb_median_frames_in_span(history: Iterable[tuple[float | None, float]], n_f
     return max(1, min(n_frames, cap))
 
 
+def frame_interval_s(times: Iterable[float]) -> float | None:
+    """The median interval of increasing frame times (oldest first); None with fewer than two
+    (steps 1 and 8 then use their frame counts as they are)."""
+    ts = list(times)
+    dts = sorted(b - a for a, b in zip(ts, ts[1:]) if b > a)
+    return dts[(len(dts) - 1) // 2] if dts else None
+
+
+def _span_frames(span_s: float, dt_s: float) -> int:
+    """Whole frame intervals of ``dt_s`` in ``span_s``, allowing 10 % of an interval of jitter."""
+    return int(span_s / dt_s + 0.1)
+
+
+def coast_frames_in_span(dt_s: float | None, config: RiskConfig = RiskConfig()) -> int:
+    """Step 1: a track may coast at most this many frames: max_coast_frames, capped at
+    max_coast_s / dt (5 frames at 30 fps, 2 at 15 fps), so a predicted box is never scored for
+    longer than 1/6 s at a lower frame rate."""
+    n = config.max_coast_frames
+    return n if dt_s is None else min(n, _span_frames(config.max_coast_s, dt_s))
+
+
+def debounce_frames_in_span(dt_s: float | None, config: RiskConfig = RiskConfig()) -> int:
+    """Step 8: the number N of raw confidences the rise debounce takes the minimum of:
+    debounce_frames, capped at 1 + debounce_max_span_s / dt, but never below 2 frames (nor
+    above debounce_frames): 3 at 30 fps, 2 at 15 fps and below."""
+    n = config.debounce_frames
+    if n <= 2 or dt_s is None:
+        return n
+    return max(2, min(n, 1 + _span_frames(config.debounce_max_span_s, dt_s)))
+
+
 def persistent_ttb_s(history: Iterable[tuple[float | None, float]], t_s: float,
                      n_frames: int, quantile: float = 0.5) -> float | None:
     """Step 7c: the median over the last ``n_frames`` entries (TTB_j, t_j) of ``history``
@@ -639,17 +684,22 @@ class RiskScorer:
     def __init__(self, config: RiskConfig = RiskConfig()) -> None:
         self.config = config
         self._ego_v: float | None = None  # the ego's speed (m/s) of the frame being assessed
+        self._times: deque = deque(maxlen=5)  # the last frames' times: the frame interval
+        self.frame_dt_s: float | None = None  # their median interval (None: fewer than two)
 
     def reset(self) -> None:
-        pass
+        self._times = deque(maxlen=5)
+        self.frame_dt_s = None
 
     def candidates(self, infos: Iterable[TrackInfo]) -> list[TrackInfo]:
-        """Tracks of a target role in the corridor, coasting at most max_coast_frames. Any other
-        role is never a collision target, whatever its motion (see the module docstring)."""
+        """Tracks of a target role in the corridor, coasting at most max_coast_frames (and
+        max_coast_s at the frame interval, step 1). Any other role is never a collision target,
+        whatever its motion (see the module docstring)."""
         cfg = self.config
         roles = cfg.target_roles
+        coast = coast_frames_in_span(self.frame_dt_s, cfg)
         return [i for i in infos if i.role in roles and i.in_corridor
-                and i.time_since_update <= cfg.max_coast_frames]
+                and i.time_since_update <= coast]
 
     def assess(self, infos, timestamp_s: float, frame_index: int = 0,
                ego_speed_mps: float | None = None) -> RiskAssessment:
@@ -661,6 +711,11 @@ class RiskScorer:
         v = ego_speed_mps
         self._ego_v = float(v) if isinstance(v, (int, float)) and not isinstance(v, bool) \
             and math.isfinite(v) and v >= 0 else None
+        if not self._times or timestamp_s != self._times[-1]:
+            if self._times and timestamp_s < self._times[-1]:  # time went back: a new recording
+                self._times.clear()
+            self._times.append(timestamp_s)
+            self.frame_dt_s = frame_interval_s(self._times)
         return self._assess(self.candidates(_infos(infos)), timestamp_s, frame_index)
 
     def _assess(self, cands: list[TrackInfo], t: float, k: int) -> RiskAssessment:  # pragma: no cover
@@ -705,7 +760,8 @@ class TtcScorer(RiskScorer):
         self.reset()
 
     def reset(self) -> None:
-        self._raw: deque = deque(maxlen=self.config.debounce_frames)
+        super().reset()
+        self._raw: deque = deque(maxlen=self.config.debounce_frames)  # raw confidences
         self._last_c = 0.0
         self._last_t: float | None = None
         self._held: tuple = (None, None, RiskReason.NONE)  # target, ttc, reason behind _last_c
@@ -932,7 +988,8 @@ class TtcScorer(RiskScorer):
             self._hw_run.pop(tid, None)
         # 8. temporal: rise debounce + release rate limit
         self._raw.append(c_raw)
-        c_deb = min(self._raw) if len(self._raw) == self._raw.maxlen else 0.0
+        n_deb = debounce_frames_in_span(self.frame_dt_s, cfg)
+        c_deb = min(list(self._raw)[-n_deb:]) if len(self._raw) >= n_deb else 0.0
         dt = 0.0 if self._last_t is None else max(0.0, t - self._last_t)
         c = max(c_deb, self._last_c - cfg.release_rate_per_s * dt)
         c = float(min(1.0, max(0.0, c)))

@@ -63,6 +63,12 @@ class SensorConfig:
     tile_height_px: int = 360
     class_name: str = "car"
     class_id: int = 2  # COCO "car"
+    # the detector also classifies the target's rear lamps, as the paper's fine-tuned RT-DETR
+    # does: one brake_on / brake_off box (over the target's box) per detected target, reported
+    # in lamp_box_recall_pct of the frames with score lamp_box_score (off: no lamp boxes)
+    lamp_boxes: bool = False
+    lamp_box_recall_pct: float = 90.0
+    lamp_box_score: float = 0.8
     seed: int = 0
 
     def __post_init__(self) -> None:
@@ -75,6 +81,10 @@ class SensorConfig:
             raise ValueError("dropout_pct must lie in 0..100")
         if not 0 < self.score <= 1:
             raise ValueError("score must lie in (0, 1]")
+        if not 0 <= self.lamp_box_recall_pct <= 100:
+            raise ValueError("lamp_box_recall_pct must lie in 0..100")
+        if not 0.5 < self.lamp_box_score <= 1:
+            raise ValueError("lamp_box_score must lie in (0.5, 1]")
         if self.tile_width_px <= 0 or self.tile_height_px <= 0:
             raise ValueError("tile size must be positive")
 
@@ -174,6 +184,8 @@ class ObjectsSensor:
         self.body = body
         self._axes = [camera_axes(c) for c in self.rig.cameras]
         self.rng = np.random.default_rng(config.seed)
+        # the lamp classifier's own stream: turning lamp boxes on keeps every box's noise
+        self._lamp_rng = np.random.default_rng([config.seed, 1])
         self.detected = 0
         self.dropped = 0
 
@@ -184,7 +196,7 @@ class ObjectsSensor:
                    tiles_ok: tuple[bool, ...] | None = None) -> Detections:
         cfg = self.config
         w, h = cfg.tile_width_px, cfg.tile_height_px
-        rows, cams = [], []
+        rows, cams, lamps = [], [], []
         for tr in truths:
             if tiles_ok is not None and not tiles_ok[tr.camera_id]:
                 continue
@@ -205,13 +217,20 @@ class ObjectsSensor:
             rows.append((x1 + off, y1, x2 + off, y2))
             cams.append(tr.camera_id)
             self.detected += 1
+            if cfg.lamp_boxes and self._lamp_rng.random() * 100.0 < cfg.lamp_box_recall_pct:
+                lamps.append(("brake_on" if tr.brake_lamps else "brake_off", len(rows) - 1))
         n = len(rows)
         if not n:
             return Detections.empty(t_s, frame_index)
-        return Detections(np.array(rows, dtype=float), np.full(n, cfg.score),
-                          np.full(n, cfg.class_id, dtype=np.int64),
-                          np.array([cfg.class_name] * n, dtype=object),
-                          np.array(cams, dtype=np.int64), t_s, frame_index)
+        names = [cfg.class_name] * n + [name for name, _ in lamps]
+        boxes = rows + [rows[i] for _, i in lamps]
+        m = len(names)
+        return Detections(np.array(boxes, dtype=float),
+                          np.array([cfg.score] * n + [cfg.lamp_box_score] * len(lamps)),
+                          np.array([cfg.class_id] * n + [-1] * len(lamps), dtype=np.int64),
+                          np.array(names, dtype=object),
+                          np.array(cams + [cams[i] for _, i in lamps], dtype=np.int64)[:m],
+                          t_s, frame_index)
 
 
 class LatencyLine:

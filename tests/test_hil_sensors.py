@@ -141,3 +141,70 @@ def test_dashes_stream_past_and_the_static_road_does_not():
     c = RENDER.render(EgoState(12.0, 10.0), None)[1]  # one dash period later
     assert not np.array_equal(a, b)
     assert np.array_equal(a, c)
+
+
+# -- lamp boxes: the detector's brake_on / brake_off classes (the paper's fine-tuned RT-DETR) ----
+def test_no_lamp_boxes_by_default():
+    sensor = ObjectsSensor(EXACT, RIG)
+    dets = sensor.detections(sensor.truth(EGO, target(20.0, lamps=True)), 0.0, 0)
+    assert list(dets.class_name) == ["car"]
+
+
+@pytest.mark.parametrize("lit, name", [(True, "brake_on"), (False, "brake_off")])
+def test_a_lamp_box_over_each_detected_target_says_its_lamp_state(lit, name):
+    cfg = SensorConfig(noise_px=0.0, noise_rel_pct=0.0, dropout_pct=0.0, lamp_boxes=True,
+                       lamp_box_recall_pct=100.0, lamp_box_score=0.7)
+    sensor = ObjectsSensor(cfg, RIG)
+    truths = sensor.truth(EGO, target(2.0, 3.5, lamps=lit))  # seen by two cameras
+    dets = sensor.detections(truths, 0.0, 0)
+    names = list(dets.class_name)
+    assert names == ["car", "car", name, name]
+    cars, lamps = dets[np.array([n == "car" for n in names])], dets[np.array([n == name for n in names])]
+    assert np.array_equal(cars.xyxy, lamps.xyxy)
+    assert list(cars.camera_id) == list(lamps.camera_id)
+    assert list(lamps.score) == [0.7, 0.7] and list(cars.score) == [cfg.score] * 2
+
+
+def test_lamp_box_recall_and_the_boxes_noise_unchanged_by_lamp_boxes():
+    base = dict(noise_px=2.0, noise_rel_pct=0.0, dropout_pct=10.0, seed=5)
+    plain = ObjectsSensor(SensorConfig(**base), RIG)
+    lamped = ObjectsSensor(SensorConfig(**base, lamp_boxes=True, lamp_box_recall_pct=30.0), RIG)
+    truths = plain.truth(EGO, target(20.0, lamps=True))
+    n, n_cars, n_lamps = 3000, 0, 0
+    for i in range(n):
+        a, b = plain.detections(truths, i / 30, i), lamped.detections(truths, i / 30, i)
+        cars = b[np.array([c == "car" for c in b.class_name], bool)] if len(b) else b
+        assert np.array_equal(a.xyxy, cars.xyxy)  # the lamps draw from their own stream
+        n_cars += len(cars)
+        n_lamps += len(b) - len(cars)
+    assert n_lamps / n_cars == pytest.approx(0.3, abs=0.03)
+
+
+@pytest.mark.parametrize("kw, msg", [
+    ({"lamp_box_recall_pct": -1.0}, "lamp_box_recall_pct must lie in 0..100"),
+    ({"lamp_box_recall_pct": 100.5}, "lamp_box_recall_pct must lie in 0..100"),
+    ({"lamp_box_score": 0.5}, r"lamp_box_score must lie in \(0.5, 1\]"),
+    ({"lamp_box_score": 1.01}, r"lamp_box_score must lie in \(0.5, 1\]"),
+])
+def test_lamp_box_settings_are_checked(kw, msg):
+    with pytest.raises(ValueError, match=msg):
+        SensorConfig(**kw)
+    SensorConfig(lamp_box_recall_pct=0.0, lamp_box_score=1.0)  # the edges themselves are fine
+
+
+@pytest.mark.timeout(120)
+def test_ccrb_40m_2mps2_warns_in_time_when_the_detector_sees_the_lamps(tmp_path):
+    """CCRb 40 m / -2 m/s^2: from the boxes alone the lead's 2 m/s^2 is 0.5 sigma of the range
+    filter at 35 m and the warning leads the brake by 1.00 s; with the lamps classified it
+    counts from the first lit frame and leads by more than the 1.2 s a driver needs."""
+    from hil.runner import BenchConfig, RunOptions, run
+    from hil.scenarios import apply_overrides, get_scenario
+
+    scn = apply_overrides(get_scenario("ccrb"), ["gap_m=40", "target_accel_mps2=-2"])
+    lead = {}
+    for lamps in (False, True):
+        bench = BenchConfig(sensor=SensorConfig(lamp_boxes=lamps))
+        rep = run(RunOptions(scn, tmp_path / str(lamps), bench=bench, plot=False))
+        assert rep["outcome"] == "avoided"
+        lead[lamps] = rep["warning_lead_s"]
+    assert lead[False] < 1.2 <= lead[True]

@@ -268,7 +268,14 @@ class BrakeEcu:
         self._dyn_timeout_us = _us(L.dynamics_timeout_s)
         self._hold_max_us = _us(L.standstill_hold_max_s)
         self._foreign_alive_us = _us(L.foreign_alive_s)
-        self._req_cycle_s = (self._req_msg.cycle_time or 10) / 1000.0
+        # the sequence tracker counts the request's cycles as its E2E receiver does: the
+        # configured cycle_s, else the DBC's GenMsgCycleTime (the receiver needs one of them)
+        cycle_ms = self._req_msg.cycle_time
+        self._req_cycle_s = (self._req_e2e.cycle_s if self._req_e2e.cycle_s is not None
+                             else cycle_ms / 1000.0 if cycle_ms else None)
+        if self._req_cycle_s is None:
+            raise ContractError("VCAS_BRAKE_REQUEST has no GenMsgCycleTime (or give "
+                                "E2EConfig.cycle_s)")
         self.reset()
 
     @staticmethod

@@ -181,7 +181,9 @@ class EcuNode:
             next_t += period
             late = self.clock() - next_t
             if late >= period:  # overran: skip the missed slots instead of bursting
-                missed = int(late // period)
+                # (1e-9: the float difference 0.11 - 0.01 is 9.99.. periods, not 10; short by
+                # one, the loop would tick a stale slot and then the due one back to back)
+                missed = int((late + 1e-9) // period)
                 self.stats["overruns"] += missed
                 next_t += missed * period
 

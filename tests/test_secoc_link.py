@@ -117,3 +117,98 @@ def test_a_frame_up_to_the_window_ahead_is_accepted(ahead):
         tx_fvm.next_tx(NAME, L.freshness_max)
     assert len(rx.receive(0.01, frames_of(tx.frames(NAME, PAYLOAD, 0.01)))) == 1
     assert seen == []
+
+
+# -- survivors of the complete mutation run (all 461 mutants) -------------------------------------
+def test_receiver_defaults_hold_four_frames_and_256_freshness_values():
+    rx = SecOCReceiver(DB, RING, FreshnessManager(), [NAME])
+    assert rx.max_pending == 4 and rx._accepted[NAME].maxlen == 256
+
+
+def test_python_can_messages_pair_by_their_interface_timestamps():
+    """A python-can Message carries its receive time in ``timestamp``: an authenticator more
+    than the pair timeout after its frame does not pair, even when both come in one call."""
+    import can
+
+    tx = SecOCTransmitter(DB, RING, FreshnessManager(), [NAME])
+    rx, seen = receiver()
+    assert rx.receive(0.0, frames_of(tx.frames(NAME, PAYLOAD, 0.0))) != []
+    (d_id, d), (a_id, a) = tx.frames(NAME, PAYLOAD, 0.01)
+    msgs = [can.Message(arbitration_id=d_id, data=d, is_extended_id=False, timestamp=5.0),
+            can.Message(arbitration_id=a_id, data=a, is_extended_id=False,
+                        timestamp=5.0 + L.pair_timeout_s + 0.005)]
+    assert rx.receive(0.01, msgs) == [] and seen[0][0] == "unpaired"
+
+
+def test_an_extended_python_can_message_on_a_protected_number_is_not_secocs():
+    import can
+
+    rx, seen = receiver()
+    m = can.Message(arbitration_id=L.frame_id, data=PAYLOAD, is_extended_id=True)
+    assert rx.receive(0.0, [m]) == [m] and seen == []
+
+
+def test_an_authenticator_with_nothing_held_is_unpaired_on_its_own_id_at_its_time():
+    tx = SecOCTransmitter(DB, RING, FreshnessManager(), [NAME])
+    rx, seen = receiver()
+    pairs = tx.frames(NAME, PAYLOAD, 0.0)
+    rx.receive(0.3, [Frame(*pairs[-1])])  # the data frame's authenticator alone
+    assert seen == [("unpaired", L.auth_frame_id, 0.3)]
+
+
+def _synced_receiver():
+    tx = SecOCTransmitter(DB, RING, FreshnessManager(), [NAME])
+    rx, seen = receiver()
+    first = tx.frames(NAME, PAYLOAD, 0.0)
+    assert rx.receive(0.0, frames_of(first)) != []
+    return tx, rx, seen, first
+
+
+def test_a_replayed_sync_pair_is_replayed_and_an_older_unseen_one_stale():
+    tx, rx, seen, first = _synced_receiver()
+    sync_pair = first[:2]  # the sync frame and its authenticator, already accepted
+    rx.receive(0.1, frames_of(sync_pair))
+    assert seen == [("replayed", L.auth_frame_id, 0.1)] and rx.counts["synced"] == 1
+    # a sync pair for a value below the last accepted that was never accepted: stale
+    fvm = FreshnessManager()
+    old = SecOCTransmitter(DB, RING, fvm, [NAME])
+    rx2, seen2 = receiver()
+    stale_sync = old.sync_frames(NAME)  # freshness 1
+    for _ in range(5):
+        tx.frames(NAME, PAYLOAD, 0.2)
+    newer = tx.sync_frames(NAME)
+    rx2.receive(0.2, frames_of(newer))  # synced far above 1
+    rx2.receive(0.3, frames_of(stale_sync))
+    assert seen2 == [("stale", L.auth_frame_id, 0.3)]
+
+
+def test_a_sync_value_with_bits_above_the_transmitted_ones_is_accepted():
+    """The sync authenticator carries only the low freshness_tx_bits of the full value; a full
+    value with the next bit set still matches (modulus 2 ** bits)."""
+    fvm = FreshnessManager()
+    bits = L.freshness_tx_bits
+    fvm.accept_rx(NAME, 0)
+    tx_fvm = FreshnessManager()
+    for _ in range((1 << bits) + 3):
+        tx_fvm.next_tx(NAME, L.freshness_max)
+    tx = SecOCTransmitter(DB, RING, tx_fvm, [NAME])
+    rx, seen = receiver()
+    rx.receive(0.0, frames_of(tx.sync_frames(NAME)))
+    assert rx.counts["synced"] == 1 and seen == []
+
+
+def test_before_the_first_sync_a_newer_held_data_frame_does_not_hide_the_sync():
+    tx = SecOCTransmitter(DB, RING, FreshnessManager(), [NAME])
+    rx, seen = receiver()
+    (s_id, s), (sa_id, sa) = tx.sync_frames(NAME)
+    rx.receive(0.0, [Frame(s_id, s), Frame(L.frame_id, PAYLOAD), Frame(sa_id, sa)])
+    assert rx.counts["synced"] == 1
+
+
+def test_the_very_last_sync_pair_replayed_is_refused():
+    tx = SecOCTransmitter(DB, RING, FreshnessManager(), [NAME])
+    rx, seen = receiver()
+    pair = tx.sync_frames(NAME)
+    rx.receive(0.0, frames_of(pair))
+    rx.receive(0.1, frames_of(pair))  # its freshness is exactly the last accepted one
+    assert rx.counts["synced"] == 1 and seen == [("replayed", L.auth_frame_id, 0.1)]

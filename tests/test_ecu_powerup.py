@@ -166,3 +166,12 @@ def test_a_request_message_without_a_cycle_time_is_a_contract_error():
     with pytest.raises(ContractError, match=r"^VCAS_BRAKE_REQUEST has no GenMsgCycleTime \(or give "
                                             r"E2EConfig\.cycle_s\)$"):
         BrakeEcu(db)
+
+
+def test_the_package_exports_the_node_lazily_and_names_a_missing_attribute():
+    import firmware_sim
+    from firmware_sim.node import EcuNode
+
+    assert firmware_sim.EcuNode is EcuNode
+    with pytest.raises(AttributeError, match=r"^module 'firmware_sim' has no attribute 'EcuNod'$"):
+        firmware_sim.EcuNod  # noqa: B018

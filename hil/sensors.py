@@ -224,12 +224,11 @@ class ObjectsSensor:
             return Detections.empty(t_s, frame_index)
         names = [cfg.class_name] * n + [name for name, _ in lamps]
         boxes = rows + [rows[i] for _, i in lamps]
-        m = len(names)
         return Detections(np.array(boxes, dtype=float),
                           np.array([cfg.score] * n + [cfg.lamp_box_score] * len(lamps)),
                           np.array([cfg.class_id] * n + [-1] * len(lamps), dtype=np.int64),
                           np.array(names, dtype=object),
-                          np.array(cams + [cams[i] for _, i in lamps], dtype=np.int64)[:m],
+                          np.array(cams + [cams[i] for _, i in lamps], dtype=np.int64),
                           t_s, frame_index)
 
 

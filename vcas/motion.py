@@ -201,19 +201,16 @@ class _BatchKalman:
         self.x[rows] = self.x[rows] @ F.T
         self.P[rows] = F @ self.P[rows] @ F.T + q_scale * Q
 
-    def update(self, rows, z: np.ndarray, var_z: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """Returns the innovations nu = z - x_pred[0] and their predicted variances S."""
+    def update(self, rows, z: np.ndarray, var_z: np.ndarray) -> None:
         P = self.P[rows]
         x = self.x[rows]
         S = P[:, 0, 0] + var_z
         K = P[:, :, 0] / S[:, None]
-        nu = z - x[:, 0]
-        x = x + K * nu[:, None]
+        x = x + K * (z - x[:, 0])[:, None]
         # Joseph-free form is fine for a scalar measurement; symmetrise against round-off.
         P = P - K[:, :, None] * P[:, 0, :][:, None, :]
         self.x[rows] = x
         self.P[rows] = (P + np.transpose(P, (0, 2, 1))) / 2
-        return nu, S
 
 
 @dataclass(frozen=True, slots=True)
@@ -234,8 +231,9 @@ class MotionEstimates:
     ttc_s: np.ndarray  # 1 / rate where closing, else NaN
     ttc_scale_s: np.ndarray  # scale-change cue alone
     ttc_range_s: np.ndarray  # range cue alone
-    # lambda of the range filter (its measured / modelled innovation variance, clipped); the
-    # stds above include sqrt(lambda). None: 1 for every track
+    # lambda: the measured / modelled noise of the track's boxes, the largest of its range and
+    # two scale filters (second differences, clipped); the stds above stay the model's.
+    # None: 1 for every track
     noise_scale: np.ndarray | None = None
 
     def __post_init__(self) -> None:
@@ -288,8 +286,7 @@ _STATE = (("_n_range", 0, (), np.int64), ("_n_scale", 0, (2,), np.int64),
           ("_last_c", np.nan, (2,), float), ("_last_frame", -1, (), np.int64),
           ("_speed_last", np.nan, (), float), ("_speeds", np.nan, ("q",), float),
           ("_n_speeds", 0, (), np.int64),
-          # range filter innovations: exponential means of nu^2 and of S (covariance matching)
-          ("_lam_r", 1.0, (), float),  # range filter: measured / modelled noise (adaptive R)
+          ("_lam_r", 1.0, (), float),  # range filter: measured / modelled noise (lambda)
           # the last two range measurements and their frames (second differences, lambda)
           ("_z_hist", np.nan, (2,), float), ("_f_hist", -9, (2,), np.int64),
           # the same for the two scale filters of a track (eta of the width, of the height)

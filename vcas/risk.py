@@ -122,12 +122,6 @@ Scorer ``ttc`` (default): last-moment braking and a forward collision warning
        (ttb_rise_per_s - 1) dt. Close ahead the box leaves the image (range and closing speed
        jump for a few frames), and once we brake the threat seems to go away because of our
        own braking; neither may release the brake at once.
-    8. Temporal: rise debounce c_deb(t) = min of the last N raw values (a single noisy frame
-       cannot brake), N = min(debounce_frames, max(2, 1 + debounce_max_span_s / dt)) at the
-       scorer's median frame interval dt: 3 frames at 30 fps, 2 at 15 fps, so the debounce
-       delays a rise by the same 2/30 s that decision_delay_s budgets at any frame rate (a
-       frame count delayed FULL by 0.2 s at 15 fps: CCRs 40 km/h collided at 5.3 km/h);
-       release rate limit c(t) >= c(t-1) - release_rate_per_s * dt.
     7c. Persistence scaled by the measured noise: vcas.motion measures per track how noisy its
        boxes are against the model, lambda = mean(d2^2) / (6 R_model) with d2 = z_k - 2 z_k-1
        + z_k-2 the second difference of three range (or box-scale) measurements in consecutive
@@ -152,6 +146,12 @@ Scorer ``ttc`` (default): last-moment braking and a forward collision warning
        escalation PARTIAL -> FULL is not delayed. The stds the filters report stay the model's (scaled by lambda, a
        real 2 m/s^2 deceleration at 20 m read insignificant under noise and the brake came too
        late: a collision, measured).
+    8. Temporal: rise debounce c_deb(t) = min of the last N raw values (a single noisy frame
+       cannot brake), N = min(debounce_frames, max(2, 1 + debounce_max_span_s / dt)) at the
+       scorer's median frame interval dt: 3 frames at 30 fps, 2 at 15 fps, so the debounce
+       delays a rise by the same 2/30 s that decision_delay_s budgets at any frame rate (a
+       frame count delayed FULL by 0.2 s at 15 fps: CCRs 40 km/h collided at 5.3 km/h);
+       release rate limit c(t) >= c(t-1) - release_rate_per_s * dt.
     9. Forward collision warning (``RiskAssessment.warning``, its own output): raw when a
        candidate with w_ov >= fcw_min_overlap_weight has TTB <= fcw_lead_s, its TTB computed with
        a_c only where significant (see below; no memory; its own median, step 7c, over its own
@@ -270,7 +270,7 @@ class RiskConfig:
     fcw_headway_frames: int = 10  # ... held this many frames in a row ...
     fcw_headway_min_speed_mps: float = 8.34  # ... at an ego speed of at least this (30 km/h)
     # step 7c: a track's TTB is the median of its last N dead-reckoned TTBs, N odd, growing
-    # with the range filter's measured noise lambda: N = 2 ceil(k (sqrt(lambda) - 1)) + 1
+    # with the track's measured noise lambda: N = 2 ceil(k (sqrt(lambda) - 1)) + 1
     ttb_median_frames_per_sigma: float = 3.0  # k
     ttb_median_max_frames: int = 9  # N at most (a real step of TTB waits (N + 1) / 2 frames)
     # ... and the window spans at most this long (8 frame intervals at 30 fps): at a lower frame
@@ -392,7 +392,8 @@ class TrackInfo:
     time_since_update: int = 0  # frames the track has been coasting
     rate_per_s: float | None = None  # fused closing rate rho = 1 / TTC (+ closing)
     rate_std_per_s: float | None = None
-    # the range filter's measured / modelled noise (vcas.motion, lambda >= 1; None: unknown = 1)
+    # measured / modelled noise of the track's boxes (vcas.motion: the largest of its range and
+    # two scale filters, lambda >= 1; None: unknown = 1)
     noise_scale: float | None = None
     # what the track is (vcas.types.DETECTION_ROLES); RiskConfig.target_roles can be targets
     role: str = "vehicle"
@@ -570,7 +571,7 @@ def time_to_brake_lead_stops_s(range_m: float, closing_speed_mps: float, lead_de
 
 def ttb_median_frames(noise_scale: float | None, config: RiskConfig = RiskConfig()) -> int:
     """Step 7c: the number N (odd, 1..ttb_median_max_frames) of frames whose dead-reckoned TTBs
-    a track's TTB is the median of, from the range filter's noise scale lambda (None: 1):
+    a track's TTB is the median of, from the track's measured noise scale lambda (None: 1):
     N = 2 ceil(k (sqrt(lambda) - 1)) + 1; 1 (no filter) at or below the modelled noise."""
     cfg = config
     lam = 1.0 if noise_scale is None or not noise_scale > 1.0 else float(noise_scale)
@@ -586,11 +587,9 @@ def ttb_median_frames_in_span(history: Iterable[tuple[float | None, float]], n_f
     at the track's frame interval (the median interval of its recent entries (TTB_j, t_j)):
     N <= 1 + span / dt, odd. At 30 fps the 9 frames of the cap span 8/30 s, at 15 fps 5 frames
     the same time."""
-    ts = [tj for _, tj in list(history)[-max(2, n_frames):]]
-    dts = sorted(b - a for a, b in zip(ts, ts[1:]) if b > a)
-    if n_frames <= 1 or not dts:
+    dt = frame_interval_s(tj for _, tj in list(history)[-max(2, n_frames):])
+    if n_frames <= 1 or dt is None:
         return max(1, n_frames)
-    dt = dts[(len(dts) - 1) // 2]
     cap = 1 + int(config.ttb_median_max_span_s / dt + 1e-6)
     cap = cap if cap % 2 else cap - 1
     return max(1, min(n_frames, cap))

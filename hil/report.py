@@ -69,21 +69,24 @@ def euro_ncap_points(family: str, rel_test_speed_kmh: float, collision: bool,
 
 
 def _contact_if_braked_at(scn, t_req_s: float, dead_s: float, tau_s: float, a_max: float,
-                          dt_s: float) -> bool:
-    from hil.world import target_state
+                          dt_s: float, script=None) -> bool:
+    from hil.world import TargetScript
 
+    target = (script or TargetScript(scn)).longitudinal
     v = scn.ego_speed_mps
     x = v * t_req_s  # unbraked until the request
     t, a = t_req_s, 0.0
     t_end = t_req_s + 30.0
+    t_acts = t_req_s + dead_s
+    rise = 1.0 - math.exp(-dt_s / tau_s)
     while t < t_end:
-        tgt = target_state(scn, t)
-        if tgt.x_m - x <= 0.0:
+        tgt_x, tgt_v, tgt_a = target(t)
+        if tgt_x - x <= 0.0:
             return True
-        if v <= 0.0 or (v <= tgt.speed_mps and tgt.accel_mps2 >= 0.0):
+        if v <= 0.0 or (v <= tgt_v and tgt_a >= 0.0):
             return False  # stopped, or no longer closing on a target that does not slow down
-        if t >= t_req_s + dead_s:
-            a += (a_max - a) * (1.0 - math.exp(-dt_s / tau_s))
+        if t >= t_acts:
+            a += (a_max - a) * rise
         v_new = max(0.0, v - a * dt_s)
         x += (v + v_new) / 2 * dt_s
         v = v_new
@@ -104,18 +107,23 @@ def physical_limit(scn, dead_s: float | None = None, tau_s: float | None = None,
     a_max = hp.max_decel_mps2 if a_max is None else a_max
     if scn.lane_offset_m or scn.lane_change_m:
         return None
+    from hil.world import TargetScript
+
+    script = TargetScript(scn)  # the target's constants once, not per instant searched
+
+    def contact(t_req_s: float) -> bool:
+        return _contact_if_braked_at(scn, t_req_s, dead_s, tau_s, a_max, dt_s, script)
+
     hi = scn.duration_s
-    if _contact_if_braked_at(scn, 0.0, dead_s, tau_s, a_max, dt_s):
+    if contact(0.0):
         return None
-    if not _contact_if_braked_at(scn, hi, dead_s, tau_s, a_max, dt_s):
+    if not contact(hi):
         return None
     lo = 0.0
     while hi - lo > 0.002:
         mid = (lo + hi) / 2
-        lo, hi = (lo, mid) if _contact_if_braked_at(scn, mid, dead_s, tau_s, a_max, dt_s) else (mid, hi)
-    from hil.world import target_state
-
-    tgt = target_state(scn, lo)
+        lo, hi = (lo, mid) if contact(mid) else (mid, hi)
+    tgt = script.at(lo)
     closing = scn.ego_speed_mps - tgt.speed_mps
     gap = tgt.x_m - scn.ego_speed_mps * lo
     return lo, (gap / closing if closing > 1e-6 else None)

@@ -124,27 +124,28 @@ class TargetScript:
         self.lc_at, self.lc_m = scn.lane_change_at_s, scn.lane_change_m
         self.lc_dur = scn.lane_change_duration_s
 
-    def at(self, t_s: float) -> TargetState:
+    def longitudinal(self, t_s: float) -> tuple[float, float, float]:
+        """``(x_m, speed_mps, accel_mps2)`` at ``t_s``: the part of :meth:`at` a search over
+        many instants needs (``hil.report.physical_limit``), without building a state."""
         v0, a, x0, t_a = self.v0, self.a, self.x0, self.t_a
         if a == 0.0 or t_s <= t_a:
-            v, x, acc = v0, x0 + v0 * t_s, 0.0
+            return x0 + v0 * t_s, v0, (a if a != 0.0 and t_s == t_a else 0.0)
+        v_final, ramp = self.v_final, self.ramp
+        tau = t_s - t_a
+        x_a = x0 + v0 * t_a
+        if tau < ramp:
+            return x_a + v0 * tau + 0.5 * a * tau * tau, v0 + a * tau, a
+        return x_a + v0 * ramp + 0.5 * a * ramp * ramp + v_final * (tau - ramp), v_final, 0.0
+
+    def at(self, t_s: float) -> TargetState:
+        x, v, acc = self.longitudinal(t_s)
+        a = self.a
+        if a == 0.0 or t_s <= self.t_a:
             lamps = False
-            if a != 0.0 and t_s == t_a:
-                acc = a
         else:
-            v_final, ramp = self.v_final, self.ramp
-            tau = t_s - t_a
-            x_a = x0 + v0 * t_a
-            if tau < ramp:
-                v = v0 + a * tau
-                x = x_a + v0 * tau + 0.5 * a * tau * tau
-                acc = a
-            else:
-                v = v_final
-                x = x_a + v0 * ramp + 0.5 * a * ramp * ramp + v_final * (tau - ramp)
-                acc = 0.0
             # a braked car keeps its brake lamps lit at standstill (the driver holds the brake)
-            lamps = a < -BRAKE_LAMP_DECEL_MPS2 and (tau < ramp or v_final <= 0.0)
+            lamps = a < -BRAKE_LAMP_DECEL_MPS2 and (t_s - self.t_a < self.ramp
+                                                    or self.v_final <= 0.0)
         y = self.y0
         if self.lc_at >= 0:
             y += self.lc_m * _smooth_step((t_s - self.lc_at) / self.lc_dur)

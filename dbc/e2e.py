@@ -49,6 +49,7 @@ Data is usable only in VALID and only for a frame whose status is OK or OKSOMELO
 from __future__ import annotations
 
 import enum
+import functools
 import math
 from collections import deque
 from dataclasses import dataclass, field
@@ -101,6 +102,14 @@ def _ids(message) -> tuple[int, ...]:
     return cached
 
 
+@functools.lru_cache(maxsize=4096)
+def _crc(data: bytes, data_id: int) -> int:
+    """cantools' Profile 2 CRC, remembered per frame: a bus carries few distinct frames (16
+    counters times the few contents of a steady message) and the CRC is pure Python (crccheck,
+    about 20 us a frame). Bounded, so a flood of distinct frames only costs the computation."""
+    return compute_profile2_crc(data, data_id)
+
+
 def protect(message, payload: bytes | bytearray, counter: int) -> bytes:
     """Return ``payload`` with COUNTER (low nibble of byte 1) set to ``counter`` and the CRC in byte 0."""
     if len(payload) < 2:
@@ -108,7 +117,7 @@ def protect(message, payload: bytes | bytearray, counter: int) -> bytes:
     counter %= COUNTER_MODULO
     data = bytearray(payload)
     data[1] = (data[1] & 0xF0) | counter
-    data[0] = compute_profile2_crc(bytes(data), _ids(message)[counter])
+    data[0] = _crc(bytes(data), _ids(message)[counter])
     return bytes(data)
 
 
@@ -121,7 +130,7 @@ def check_crc(message, payload: bytes | bytearray) -> bool:
     if len(payload) < 2:
         return False
     data_id = _ids(message)[counter_of(payload)]
-    return compute_profile2_crc(bytes(payload), data_id) == payload[0]
+    return _crc(bytes(payload), data_id) == payload[0]
 
 
 class E2EStatus(enum.Enum):

@@ -34,6 +34,31 @@ def test_all_16_counters_protect_and_verify(req, counter):
     assert req.decode(data)["COUNTER"] == counter
 
 
+@settings(max_examples=200, deadline=None)
+@given(payload=st.binary(min_size=8, max_size=8), counter=st.integers(0, 15),
+       flip=st.integers(0, 63))
+def test_remembered_crcs_agree_with_cantools_frame_after_frame(db, payload, counter, flip):
+    # the CRC is remembered per frame (dbc.e2e._crc); asking again, after other frames, or
+    # for the same frame with one bit flipped must give cantools' answer every time
+    req = db.get_message_by_name("VCAS_BRAKE_REQUEST")
+    data = protect(req, payload, counter)
+    ids = data_id_list(req)
+    for _ in range(2):
+        assert data[0] == compute_profile2_crc(data, ids[counter]) and check_crc(req, data)
+    bad = (int.from_bytes(data, "big") ^ (1 << flip)).to_bytes(8, "big")
+    assert check_crc(req, bad) == (compute_profile2_crc(bad, ids[bad[1] & 0x0F]) == bad[0])
+    assert check_crc(req, data)
+
+
+def test_remembering_crcs_takes_bounded_memory(req):
+    # a flood of distinct frames (an attacker, random garbage) must not grow the memory
+    from dbc.e2e import _crc
+
+    for i in range(5000):
+        check_crc(req, i.to_bytes(8, "big"))
+    assert _crc.cache_info().currsize <= 4096
+
+
 def test_protect_keeps_the_high_nibble_of_byte1(req):
     data = frame(req, 5, REQUEST_MODE=4)
     assert req.decode(data)["REQUEST_MODE"] == "FULL"

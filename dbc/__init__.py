@@ -53,14 +53,34 @@ def _is_enumeration(sig) -> bool:
     return bool(sig.choices) and not sig.unit and sig.scale == 1 and sig.offset == 0
 
 
+#: distinct frames whose range verdict :func:`out_of_range` remembers per message
+RANGE_MEMO_FRAMES = 1024
+
+
 def out_of_range(message, data: bytes) -> list[str]:
     """Names of the signals of ``data`` outside their DBC range ``[minimum|maximum]``, or of
     enumerations (a value table on a unit-less integer) holding a value the table does not
     define. ``[]``: every signal is within the contract. Raw values are compared, so a physical
     maximum that the raw field can exceed (CONFIDENCE raw 255 = 127.5 % against 100 %) is caught
     exactly, without float rounding.
+
+    The ECU asks this of every frame it receives; the verdict is remembered per distinct frame
+    (at most :data:`RANGE_MEMO_FRAMES` per message, then forgotten all at once).
     """
-    raw = message.decode(bytes(data), decode_choices=False, scaling=False)
+    data = bytes(data)
+    memo = getattr(message, "_vcas_range_memo", None)
+    if memo is None:
+        memo = message._vcas_range_memo = {}
+    verdict = memo.get(data)
+    if verdict is None:
+        if len(memo) >= RANGE_MEMO_FRAMES:
+            memo.clear()
+        verdict = memo[data] = tuple(_out_of_range(message, data))
+    return list(verdict)
+
+
+def _out_of_range(message, data: bytes) -> list[str]:
+    raw = message.decode(data, decode_choices=False, scaling=False)
     bad = []
     for sig in message.signals:
         value = raw[sig.name]

@@ -231,3 +231,29 @@ def test_validate_contract_names_the_message_and_what_it_lacks(change, msg):
     with pytest.raises(ContractError) as info:
         validate_contract(db, source="c.dbc")
     assert str(info.value) == f"c.dbc: {msg}"
+
+
+# -- the verdict remembered per frame (the ECU asks for every frame it receives) ---------------
+def test_a_remembered_verdict_is_the_same_and_cannot_be_changed_by_the_caller():
+    req = DB.get_message_by_name("VCAS_BRAKE_REQUEST")
+    bad = bytearray(8)
+    bad[3] = 0xFF  # some signal out of range or not: whatever the fresh check says
+    fresh = list(out_of_range(req, bytes(bad)))
+    first = out_of_range(req, bad)
+    first.append("POISON")  # a caller editing its answer must not edit the next one
+    assert out_of_range(req, bytes(bad)) == fresh == out_of_range(req, bytearray(bad))
+
+
+def test_remembering_verdicts_takes_bounded_memory():
+    import cantools
+
+    from dbc import DBC_PATH, RANGE_MEMO_FRAMES
+
+    msg = cantools.database.load_file(str(DBC_PATH)).get_message_by_name("VCAS_BRAKE_REQUEST")
+    verdicts = {}
+    for i in range(RANGE_MEMO_FRAMES + 500):  # a flood of distinct frames
+        data = i.to_bytes(8, "little")
+        verdicts[data] = out_of_range(msg, data)
+        assert len(msg._vcas_range_memo) <= RANGE_MEMO_FRAMES
+    fresh = cantools.database.load_file(str(DBC_PATH)).get_message_by_name("VCAS_BRAKE_REQUEST")
+    assert all(out_of_range(fresh, d) == v for d, v in list(verdicts.items())[::97])

@@ -72,7 +72,7 @@ def _contact_if_braked_at(scn, t_req_s: float, dead_s: float, tau_s: float, a_ma
                           dt_s: float, script=None) -> bool:
     from hil.world import TargetScript
 
-    target = (script or TargetScript(scn)).longitudinal
+    target = (script if script is not None else TargetScript(scn)).longitudinal
     v = scn.ego_speed_mps
     x = v * t_req_s  # unbraked until the request
     t, a = t_req_s, 0.0

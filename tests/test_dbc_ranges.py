@@ -257,3 +257,18 @@ def test_remembering_verdicts_takes_bounded_memory():
         assert len(msg._vcas_range_memo) <= RANGE_MEMO_FRAMES
     fresh = cantools.database.load_file(str(DBC_PATH)).get_message_by_name("VCAS_BRAKE_REQUEST")
     assert all(out_of_range(fresh, d) == v for d, v in list(verdicts.items())[::97])
+
+
+def test_a_frame_seen_before_is_not_decoded_again():
+    import cantools
+
+    from dbc import DBC_PATH
+
+    msg = cantools.database.load_file(str(DBC_PATH)).get_message_by_name("VCAS_BRAKE_REQUEST")
+    calls = []
+    decode = msg.decode
+    msg.decode = lambda *a, **k: calls.append(a[0]) or decode(*a, **k)
+    a, b = bytes(8), bytes([0, 0, 0, 0, 0, 0, 0, 1])
+    for data in (a, b, a, bytearray(a), b):
+        out_of_range(msg, data)
+    assert calls == [a, b]  # each distinct frame decoded once

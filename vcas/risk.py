@@ -184,38 +184,20 @@ import math
 from collections import deque
 from collections.abc import Iterable, Mapping
 
+from vcas import risk_config as _config, risk_corridor as _corridor, risk_timing as _timing
 from vcas.motion import ttc_kinematic_s
 from vcas.types import RiskAssessment, RiskReason
 # the stage's parts, re-exported here (``from vcas.risk import ...`` is the public path)
 from vcas.risk_config import _INF, RiskConfig, TrackInfo
-from vcas.risk_corridor import EgoCorridor
+from vcas.risk_corridor import EgoCorridor  # noqa: F401  (re-exported)
 from vcas.risk_timing import (brake_confidence_of_ttb, coast_frames_in_span,
                               debounce_frames_in_span, frame_interval_s, headway_s,
                               persistent_ttb_s, required_decel_now_mps2,
                               time_to_brake_lead_stops_s, time_to_brake_s, ttb_median_frames,
                               ttb_median_frames_in_span)
 
-__all__ = [
-    "EgoCorridor",
-    "PaperScorer",
-    "RiskConfig",
-    "RiskScorer",
-    "SCORERS",
-    "TrackInfo",
-    "TtcScorer",
-    "brake_confidence_of_ttb",
-    "coast_frames_in_span",
-    "debounce_frames_in_span",
-    "frame_interval_s",
-    "headway_s",
-    "make_scorer",
-    "persistent_ttb_s",
-    "required_decel_now_mps2",
-    "time_to_brake_lead_stops_s",
-    "time_to_brake_s",
-    "ttb_median_frames",
-    "ttb_median_frames_in_span",
-]
+__all__ = ["PaperScorer", "RiskScorer", "SCORERS", "TtcScorer", "make_scorer",
+           *_config.__all__, *_corridor.__all__, *_timing.__all__]
 
 
 # -- scorers -------------------------------------------------------------------------------------

@@ -281,7 +281,7 @@ def test_authenticator_input_uses_only_the_freshness_bits_it_is_given(fv, high, 
 @pytest.fixture
 def time_zone(monkeypatch):
     """Run under a time zone far from UTC (as a Jetson set to local time is)."""
-    monkeypatch.setenv("TZ", "Asia/Kolkata")
+    monkeypatch.setenv("TZ", "IST-5:30")  # POSIX form: UTC+5:30 without a tz database
     time.tzset()
     yield
     monkeypatch.undo()

@@ -84,12 +84,13 @@ def _mac(bits: int, start: int = 23, order: int = 0):
                  "SecOC_FreshnessLength must be 16..64 bits", id="fv-length-15"),
     pytest.param([(FV_LENGTH, FV_LENGTH.replace("48", "65"))],
                  "SecOC_FreshnessLength must be 16..64 bits", id="fv-length-65"),
-    # a 16-bit truncated value (MAC 40 bits, KEY_ID moved to the last byte) as long as the full
+    # a 16-bit truncated value as long as the full one (MAC 40 bits, KEY_ID in the last byte)
     pytest.param([(FV_LENGTH, FV_LENGTH.replace("48", "16")), _sync_fv(16),
                   (AUTH_SIGNALS, AUTH_SIGNALS
                    .replace("0|12@1+ (1,0) [0|4095]", "0|16@1+ (1,0) [0|65535]")
                    .replace("KEY_ID : 12|4@1+", "KEY_ID : 56|4@1+")
-                   .replace("23|48@0+ (1,0) [0|281474976710655]", "23|40@0+ (1,0) [0|1099511627775]"))],
+                   .replace("23|48@0+ (1,0) [0|281474976710655]",
+                            "23|40@0+ (1,0) [0|1099511627775]"))],
                  "truncated FRESHNESS must be shorter than the full value", id="fv-tx-equal"),
     pytest.param([_mac(31)], "MAC must be 32..128 bits", id="mac-31"),
     pytest.param([_mac(48, start=16, order=1)], "MAC must be big-endian (leading CMAC bits)",

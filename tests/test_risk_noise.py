@@ -159,6 +159,17 @@ def test_the_window_spans_at_most_8_frame_intervals_of_30_fps(dt, n, want):
                                      [(2.0 - j * dt, j * dt) for j in range(9)], n) == want
 
 
+@pytest.mark.parametrize("fps, want", [(29.97, 9), (30 / 1.01, 9), (30 / 1.02, 7),
+                                       (15 / 1.02, 5), (15 / 1.05, 3)])
+def test_the_window_allows_a_tenth_of_an_interval_of_jitter(fps, want):
+    """As the coasting and debounce windows (Risk, steps 1 and 8), the span may be a tenth of
+    an interval longer: an NTSC camera at 29.97 fps, or one whose median interval is 1 % long,
+    keeps the 9 frames of 30 fps (8 intervals 0.1 % and 1 % over 8/30 s); 2 % long it has 7
+    (the count stays odd); at 15 fps 2 % long keeps its 5."""
+    dt = 1.0 / fps
+    assert ttb_median_frames_in_span([(2.0 - j * dt, j * dt) for j in range(9)], 9) == want
+
+
 def test_the_span_is_read_from_the_median_frame_interval():
     h = [(2.0, t) for t in (0.0, DT, 2 * DT, 4 * DT, 5 * DT, 6 * DT)]  # one frame missing
     assert ttb_median_frames_in_span(h, 9) == 9

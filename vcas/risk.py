@@ -132,8 +132,10 @@ Scorer ``ttc`` (default): last-moment braking and a forward collision warning
        for now (TTB falls 1:1 with time)::
 
            TTB_7c(t) = median_{j < N} (TTB(t_j) - (t - t_j)),   no prediction = +inf
-           N = min(2 ceil(k (sqrt(lambda) - 1)) + 1, ttb_median_max_frames, 1 + span / dt),
+           N = min(2 ceil(k (sqrt(lambda) - 1)) + 1, ttb_median_max_frames,
+               1 + floor(span / dt + 0.1)),
            k = ttb_median_frames_per_sigma, span = ttb_median_max_span_s (8/30 s), N odd
+           (+ 0.1: a tenth of an interval of jitter, as in steps 1 and 8; 29.97 fps keeps 9)
 
        so N = 1 (the raw TTB) at the modelled noise, and a dip must last (N + 1) / 2 frames
        (5 at most: 0.17 s) to count; a steady fall is not delayed. (CCRm 30 km/h with 5 % box

@@ -121,7 +121,8 @@ def ttb_median_frames_in_span(history: Iterable[tuple[float | None, float]], n_f
     dt = frame_interval_s(tj for _, tj in list(history)[-max(2, n_frames):])
     if n_frames <= 1 or dt is None:
         return max(1, n_frames)
-    cap = 1 + int(config.ttb_median_max_span_s / dt + 1e-6)
+    # a tenth of an interval of jitter, as the other windows (a 29.97 fps camera keeps its 9)
+    cap = 1 + _span_frames(config.ttb_median_max_span_s, dt)
     cap = cap if cap % 2 else cap - 1
     return max(1, min(n_frames, cap))
 

@@ -182,14 +182,27 @@ def pytest_runtest_protocol(item, nextitem):
     return True
 
 
-def dbc_variant(tmp_path, old: str, new: str):
-    """A copy of dbc/vcas.dbc with one piece of text replaced (the text must be there)."""
+def fresh_dbc():
+    """A private copy of the contract, to edit in a test (load_database() is shared: never edit
+    it; cantools loads strictly by default)."""
+    import cantools
+
+    from dbc import DBC_PATH
+
+    return cantools.database.load_file(str(DBC_PATH))
+
+
+def dbc_variant(tmp_path, old: str, new: str, *more: tuple[str, str]):
+    """A copy of dbc/vcas.dbc with pieces of text replaced: ``old`` by ``new``, then each
+    further (old, new) pair of ``more`` in turn (each old text must be there exactly once)."""
     from dbc import DBC_PATH
 
     text = DBC_PATH.read_text()
-    assert old in text, old
+    for o, n in ((old, new), *more):
+        assert text.count(o) == 1, o
+        text = text.replace(o, n)
     bad = tmp_path / "bad.dbc"
-    bad.write_text(text.replace(old, new))
+    bad.write_text(text)
     return bad
 
 

@@ -8,6 +8,8 @@ import pytest
 
 from dbc import load_database, out_of_range
 
+from conftest import fresh_dbc
+
 DB = load_database()
 
 
@@ -222,11 +224,7 @@ def test_a_parser_error_without_a_message_names_its_type(tmp_path, monkeypatch):
     (lambda m: setattr(m, "cycle_time", None), "message VCAS_BRAKE_REQUEST has no GenMsgCycleTime"),
 ])
 def test_validate_contract_names_the_message_and_what_it_lacks(change, msg):
-    import cantools
-
-    from dbc import DBC_PATH
-
-    db = cantools.database.load_file(str(DBC_PATH))
+    db = fresh_dbc()
     change(db.get_message_by_name("VCAS_BRAKE_REQUEST"))
     with pytest.raises(ContractError) as info:
         validate_contract(db, source="c.dbc")
@@ -245,26 +243,20 @@ def test_a_remembered_verdict_is_the_same_and_cannot_be_changed_by_the_caller():
 
 
 def test_remembering_verdicts_takes_bounded_memory():
-    import cantools
+    from dbc import RANGE_MEMO_FRAMES
 
-    from dbc import DBC_PATH, RANGE_MEMO_FRAMES
-
-    msg = cantools.database.load_file(str(DBC_PATH)).get_message_by_name("VCAS_BRAKE_REQUEST")
+    msg = fresh_dbc().get_message_by_name("VCAS_BRAKE_REQUEST")
     verdicts = {}
     for i in range(RANGE_MEMO_FRAMES + 500):  # a flood of distinct frames
         data = i.to_bytes(8, "little")
         verdicts[data] = out_of_range(msg, data)
         assert len(msg._vcas_range_memo) <= RANGE_MEMO_FRAMES
-    fresh = cantools.database.load_file(str(DBC_PATH)).get_message_by_name("VCAS_BRAKE_REQUEST")
+    fresh = fresh_dbc().get_message_by_name("VCAS_BRAKE_REQUEST")
     assert all(out_of_range(fresh, d) == v for d, v in list(verdicts.items())[::97])
 
 
 def test_a_frame_seen_before_is_not_decoded_again():
-    import cantools
-
-    from dbc import DBC_PATH
-
-    msg = cantools.database.load_file(str(DBC_PATH)).get_message_by_name("VCAS_BRAKE_REQUEST")
+    msg = fresh_dbc().get_message_by_name("VCAS_BRAKE_REQUEST")
     calls = []
     decode = msg.decode
     msg.decode = lambda *a, **k: calls.append(a[0]) or decode(*a, **k)

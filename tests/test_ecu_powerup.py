@@ -6,17 +6,14 @@ run of ``firmware_sim/core.py`` (docs/mutation-report.md)."""
 from __future__ import annotations
 
 import math
-from pathlib import Path
 
-import cantools
 import pytest
 
-from dbc import ContractError, load_database
+from dbc import ContractError
 from dbc.e2e import E2EConfig
-from firmware_sim import BrakeEcu, EcuLimits, Frame, HydraulicModel, HydraulicParams
-from test_ecu_core import INIT_S, Sim
-
-DBC_PATH = Path(__file__).resolve().parents[1] / "dbc" / "vcas.dbc"
+from firmware_sim import BrakeEcu, Frame, HydraulicModel
+from conftest import fresh_dbc
+from test_ecu_core import Sim
 
 DEAD_S = 0.030
 TAU_S = 0.120
@@ -29,19 +26,14 @@ def test_without_a_database_the_ecu_loads_the_contract_itself():
     assert ecu.step(1.0, None)  # None: nothing received; the first status frame goes out
 
 
-def _fresh_dbc():
-    """A private copy of the contract (load_database() is shared: never edit it)."""
-    return cantools.database.load_file(str(DBC_PATH))
-
-
 def test_construction_errors_name_what_is_wrong(db):
     with pytest.raises(TypeError, match="^limits must be an EcuLimits$"):
         BrakeEcu(db, limits={"request_timeout_s": 0.03})
-    no_cycle = _fresh_dbc()
+    no_cycle = fresh_dbc()
     no_cycle.get_message_by_name("BRAKE_ECU_STATUS").cycle_time = None
     with pytest.raises(ContractError, match="^BRAKE_ECU_STATUS has no GenMsgCycleTime$"):
         BrakeEcu(no_cycle)
-    short = _fresh_dbc()
+    short = fresh_dbc()
     sig = short.get_message_by_name("VCAS_BRAKE_REQUEST").get_signal_by_name("REQUEST_MODE")
     sig.choices = {k: v for k, v in sig.choices.items() if str(v) not in ("PARTIAL", "FULL")}
     with pytest.raises(ContractError,
@@ -154,14 +146,14 @@ def test_the_sequence_tracker_counts_the_request_cycles_as_its_e2e_receiver_does
     """How far one sender's counter may step depends on the cycles that passed: the E2E
     configuration's cycle_s when given, else the request message's GenMsgCycleTime (the E2E
     receiver counts missed cycles the same way)."""
-    db = _fresh_dbc()
+    db = fresh_dbc()
     db.get_message_by_name("VCAS_BRAKE_REQUEST").cycle_time = cycle_ms
     ecu = BrakeEcu(db, e2e=E2EConfig(cycle_s=cycle_s))
     assert ecu._sequences.cycle_s == expect_s
 
 
 def test_a_request_message_without_a_cycle_time_is_a_contract_error():
-    db = _fresh_dbc()
+    db = fresh_dbc()
     db.get_message_by_name("VCAS_BRAKE_REQUEST").cycle_time = None
     with pytest.raises(ContractError, match=r"^VCAS_BRAKE_REQUEST has no GenMsgCycleTime \(or give "
                                             r"E2EConfig\.cycle_s\)$"):

@@ -20,9 +20,11 @@ from cantools.database.can import Message, Signal
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from dbc import DBC_PATH, ContractError, load_database
+from dbc import ContractError, load_database
 from dbc.secoc import (PROTECTED, KeyRing, RawFields, SecOCKey, authenticator_input,
                        load_key_file, secoc_layouts, write_key_file)
+
+from conftest import dbc_variant, fresh_dbc
 
 REPO = Path(__file__).resolve().parents[1]
 REQ = "message VCAS_BRAKE_REQUEST: "
@@ -44,14 +46,8 @@ SYNC_FV = ('BO_ 1792 VCAS_BRAKE_REQUEST_SYNC: 8 VCAS\n'
 
 
 def _variant(tmp_path, *edits):
-    """The contract DBC with each (old, new) replaced; ``old`` must occur exactly once."""
-    text = DBC_PATH.read_text()
-    for old, new in edits:
-        assert text.count(old) == 1, old
-        text = text.replace(old, new)
-    p = tmp_path / "variant.dbc"
-    p.write_text(text)
-    return p
+    """The contract DBC with each (old, new) of ``edits`` replaced (conftest.dbc_variant)."""
+    return dbc_variant(tmp_path, *edits[0], *edits[1:])
 
 
 def _sync_fv(bits: int):
@@ -188,7 +184,7 @@ def test_protected_messages_after_plain_ones_are_all_found(tmp_path):
 
 def test_layouts_are_built_once_per_database():
     # the 10 ms path of both ends asks for the layouts every frame: it must not rebuild them
-    db = cantools.database.load_file(str(DBC_PATH), database_format="dbc", strict=True)
+    db = fresh_dbc()
     first = secoc_layouts(db)
     assert set(first) == set(PROTECTED)
     assert secoc_layouts(db) is first

@@ -68,11 +68,11 @@ def euro_ncap_points(family: str, rel_test_speed_kmh: float, collision: bool,
     return 0.0
 
 
-def _contact_if_braked_at(scn, t_req_s: float, dead_s: float, tau_s: float, a_max: float,
-                          dt_s: float, script=None) -> bool:
-    from hil.world import TargetScript
-
-    target = (script if script is not None else TargetScript(scn)).longitudinal
+def _contact_if_braked_at(scn, script, t_req_s: float, dead_s: float, tau_s: float,
+                          a_max: float, dt_s: float) -> bool:
+    """Whether the ego of ``scn`` touches the target (``script``: its hil.world.TargetScript)
+    when full braking is requested at ``t_req_s``."""
+    target = script.longitudinal
     v = scn.ego_speed_mps
     x = v * t_req_s  # unbraked until the request
     t, a = t_req_s, 0.0
@@ -112,7 +112,7 @@ def physical_limit(scn, dead_s: float | None = None, tau_s: float | None = None,
     script = TargetScript(scn)  # the target's constants once, not per instant searched
 
     def contact(t_req_s: float) -> bool:
-        return _contact_if_braked_at(scn, t_req_s, dead_s, tau_s, a_max, dt_s, script)
+        return _contact_if_braked_at(scn, script, t_req_s, dead_s, tau_s, a_max, dt_s)
 
     hi = scn.duration_s
     if contact(0.0):

@@ -150,7 +150,8 @@ class Camera(_Node):
         self.faults = faults
         self.sched, self.world = sched, world
         self.perception = None
-        self.sensor = ObjectsSensor(cfg, rig)
+        night = bool(world is not None and world.scenario.night)
+        self.sensor = ObjectsSensor(cfg, rig, night=night)
         self.line = LatencyLine()
         self.index = 0
         self.n_cams = len(rig.cameras)
@@ -167,7 +168,9 @@ class Camera(_Node):
             from hil.oracle import OracleDetector
             from hil.render import SceneRenderer
 
-            self.renderer = SceneRenderer(rig)
+            from hil.render import RenderConfig
+
+            self.renderer = SceneRenderer(rig, RenderConfig(night=night))
             self.oracle = OracleDetector(self.sensor)
         self.detector = None
         if kind == "camera":  # photo-real frames read by a real detector (hil.camera)

@@ -15,6 +15,16 @@ What is drawn, per camera tile (painter's order, far to near):
     stop lamp (CHMSL). The lamps are dim red when off and bright red with a glow when the target
     brakes (``TargetState.brake_lamps``).
 
+At night (``RenderConfig.night``, from ``Scenario.night``) the same scene is dark and lit by the
+ego's low beams: the road, its markings and the target's body are the day colours scaled by the
+beam's illumination ``L(x) = beam_peak min(1, (beam_full_m / x)^2)`` at their distance x ahead
+(0 beyond ``beam_reach_m``, never below ``night_ambient`` on the body); the tail lamps are lit in every
+frame (dim red with a small glow), the brake lamps brighter and over-exposed with a larger glow,
+and the CHMSL, which has no tail-lamp function, is lit only while the target brakes. An
+oncoming car's headlights (two white discs with a bloom, in the next lane to the left, 0.7 m
+up) sweep from 150 m towards the ego as glare; nothing detects that car (the oracle knows only
+the target), it is there to be ignored by the lamp analysis.
+
 Polygons lying partly behind a camera are clipped against its near plane (Sutherland-Hodgman in
 camera coordinates) before projection, so side cameras render cars beside the ego correctly.
 """
@@ -56,6 +66,22 @@ class RenderConfig:
     dash_m: float = 3.0
     gap_m: float = 9.0
     near_m: float = 0.3
+    # night (see the module docstring)
+    night: bool = False
+    night_sky_bgr: tuple[int, int, int] = (14, 9, 6)
+    night_grass_bgr: tuple[int, int, int] = (8, 12, 8)
+    night_road_bgr: tuple[int, int, int] = (18, 18, 18)
+    beam_peak: float = 0.55  # the beams' light near the car, as a fraction of daylight ...
+    beam_full_m: float = 12.0  # ... up to here ...
+    beam_reach_m: float = 60.0  # ... falling as (beam_full_m / x)^2, and not beyond here
+    night_ambient: float = 0.06  # the least light on the target's body (street, sky)
+    tail_lamp_bgr: tuple[int, int, int] = (30, 30, 160)  # tail lamps, lit all night
+    tail_lamp_glow: float = 0.35
+    night_lamp_on_bgr: tuple[int, int, int] = (150, 150, 255)  # brake lamps: over-exposed
+    night_lamp_glow: float = 0.85
+    night_chmsl_off_bgr: tuple[int, int, int] = (12, 12, 30)
+    glare: bool = True  # the oncoming car's headlights
+    glare_bgr: tuple[int, int, int] = (235, 245, 255)
 
 
 def clip_polygon_near(pc: np.ndarray, near_m: float) -> np.ndarray:
@@ -151,15 +177,54 @@ class SceneRenderer:
         h, w = cam.height_px, cam.width_px
         img = np.empty((h, w, 3), np.uint8)
         hor = int(round(min(max(cam.horizon_v_px(), 0), h)))
-        img[:hor] = cfg.sky_bgr
-        img[hor:] = cfg.grass_bgr
+        night = cfg.night
+        img[:hor] = cfg.night_sky_bgr if night else cfg.sky_bgr
+        img[hor:] = cfg.night_grass_bgr if night else cfg.grass_bgr
         half = LANE_WIDTH_M * (cfg.lanes_each_side + 0.5)
         far = cfg.draw_distance_m
-        self._fill(img, ci, self._ground_quad(-8.0, far, -half - 0.5, half + 0.5), cfg.road_bgr)
-        for y in (-half, half):
-            self._fill(img, ci, self._ground_quad(-8.0, far, y - 0.08, y + 0.08), cfg.marking_bgr)
+        if not night:
+            self._fill(img, ci, self._ground_quad(-8.0, far, -half - 0.5, half + 0.5),
+                       cfg.road_bgr)
+            for y in (-half, half):
+                self._fill(img, ci, self._ground_quad(-8.0, far, y - 0.08, y + 0.08),
+                           cfg.marking_bgr)
+        else:  # the beam's pool of light on the road and its edge lines, in bands of distance
+            for x0, x1 in self._beam_bands(-8.0, far):
+                xm = max(x0, 0.0) + (x1 - max(x0, 0.0)) / 2
+                self._fill(img, ci, self._ground_quad(x0, x1, -half - 0.5, half + 0.5),
+                           self._lit(cfg.road_bgr, cfg.night_road_bgr, xm))
+                for y in (-half, half):
+                    self._fill(img, ci, self._ground_quad(x0, x1, y - 0.08, y + 0.08),
+                               self._lit(cfg.marking_bgr, cfg.night_road_bgr, xm))
         self._static_cache[ci] = img
         return img
+
+    # -- night light -----------------------------------------------------------------------
+    def illumination(self, x_m: float) -> float:
+        """Low-beam light at ``x_m`` ahead, 0..1 of daylight: beam_peak up to beam_full_m, then
+        beam_peak (beam_full_m / x)^2, 0 beyond beam_reach_m (day: always 1)."""
+        cfg = self.config
+        if not cfg.night:
+            return 1.0
+        if x_m > cfg.beam_reach_m:
+            return 0.0
+        return cfg.beam_peak * min(1.0, (cfg.beam_full_m / max(x_m, 1e-6)) ** 2)
+
+    def _lit(self, day_bgr, dark_bgr, x_m: float, floor: float = 0.0) -> tuple[int, int, int]:
+        """A surface's colour at ``x_m`` ahead: dark + (day - dark) * max(L(x), floor)."""
+        k = max(self.illumination(x_m), floor)
+        return tuple(int(round(d + (c - d) * k)) for c, d in zip(day_bgr, dark_bgr))
+
+    def _beam_bands(self, x_min: float, x_max: float) -> list[tuple[float, float]]:
+        """Distance bands over which the beam's light is drawn as one colour (narrow where it
+        changes fast); the last reaches ``x_max``."""
+        edges = [x_min, self.config.beam_full_m]
+        x = self.config.beam_full_m
+        while x < self.config.beam_reach_m:
+            x *= 1.15
+            edges.append(min(x, self.config.beam_reach_m))
+        edges.append(x_max)
+        return [(a, b) for a, b in zip(edges, edges[1:]) if b > a]
 
     def _background(self, cam: CameraCalibration, ci: int, ego_x_m: float) -> np.ndarray:
         cfg = self.config
@@ -178,7 +243,18 @@ class SceneRenderer:
                               np.stack([x0 + cfg.dash_m, yc + 0.07], 1), np.stack([x0, yc + 0.07], 1)],
                              axis=1)
             quads = np.concatenate([quads, np.zeros(quads.shape[:2] + (1,))], axis=2)
-            self._fill_many(img, ci, quads, cfg.marking_bgr)
+            if not cfg.night:
+                self._fill_many(img, ci, quads, cfg.marking_bgr)
+            else:  # each dash in the colour of the beam's band its middle lies in
+                mid = np.repeat(xs + cfg.dash_m / 2, len(ys))
+                bands = self._beam_bands(-8.0, cfg.draw_distance_m)
+                which = np.searchsorted([b for _, b in bands], mid)
+                for k, (x0, x1) in enumerate(bands):
+                    sel = which == k
+                    if sel.any():
+                        xm = max(x0, 0.0) + (x1 - max(x0, 0.0)) / 2
+                        self._fill_many(img, ci, quads[sel],
+                                        self._lit(cfg.marking_bgr, cfg.night_road_bgr, xm))
         return img
 
     def _target(self, img, cam: CameraCalibration, ci: int, xr: float, yc: float,
@@ -188,34 +264,50 @@ class SceneRenderer:
         yl, yr = yc + b.width_m / 2, yc - b.width_m / 2
         h = b.height_m
         cx, cy = cam.x_m, cam.y_m
+        if cfg.night:  # the body in the low beams' light: dark beyond their reach
+            dark = (0, 0, 0)
+            paint = lambda c: self._lit(c, dark, xr, cfg.night_ambient)  # noqa: E731
+        else:
+            paint = lambda c: c  # noqa: E731
         # side faces first: they never overlap the rear face in the image (convex box)
         if cy > yl:
             self._fill(img, ci, np.array([(xr, yl, 0), (xf, yl, 0), (xf, yl, h), (xr, yl, h)]),
-                       cfg.side_bgr)
+                       paint(cfg.side_bgr))
         if cy < yr:
             self._fill(img, ci, np.array([(xr, yr, 0), (xf, yr, 0), (xf, yr, h), (xr, yr, h)]),
-                       cfg.side_bgr)
+                       paint(cfg.side_bgr))
         if cx >= xr:
             return  # the rear face is not visible (we are beside or ahead of it)
 
         def rear(y0, y1, z0, z1):  # a rectangle on the rear face (y0 > y1 is fine)
             return np.array([(xr, y0, z0), (xr, y1, z0), (xr, y1, z1), (xr, y0, z1)])
 
-        self._fill(img, ci, rear(yl, yr, 0.3, h), cfg.body_bgr)
-        self._fill(img, ci, rear(yl - 0.18, yr + 0.18, 0.98, h - 0.08), cfg.window_bgr)
-        self._fill(img, ci, rear(yl, yr, 0.3, 0.5), cfg.bumper_bgr)
-        self._fill(img, ci, rear(yc + 0.26, yc - 0.26, 0.52, 0.64), (210, 210, 210))
+        self._fill(img, ci, rear(yl, yr, 0.3, h), paint(cfg.body_bgr))
+        self._fill(img, ci, rear(yl - 0.18, yr + 0.18, 0.98, h - 0.08), paint(cfg.window_bgr))
+        self._fill(img, ci, rear(yl, yr, 0.3, 0.5), paint(cfg.bumper_bgr))
+        self._fill(img, ci, rear(yc + 0.26, yc - 0.26, 0.52, 0.64), paint((210, 210, 210)))
         for y0 in (yl, yr + 0.3):  # tyres under the bumper
-            self._fill(img, ci, rear(y0 - 0.05, y0 - 0.3, 0.0, 0.32), (25, 25, 25))
-        lamps = [rear(yl - 0.04, yl - 0.36, 0.74, 0.94), rear(yr + 0.36, yr + 0.04, 0.74, 0.94),
-                 rear(yc + 0.22, yc - 0.22, h - 0.07, h - 0.02)]
-        color = cfg.lamp_on_bgr if lamps_on else cfg.lamp_off_bgr
+            self._fill(img, ci, rear(y0 - 0.05, y0 - 0.3, 0.0, 0.32), paint((25, 25, 25)))
+        tails = [rear(yl - 0.04, yl - 0.36, 0.74, 0.94), rear(yr + 0.36, yr + 0.04, 0.74, 0.94)]
+        chmsl = rear(yc + 0.22, yc - 0.22, h - 0.07, h - 0.02)
+        if cfg.night:
+            if lamps_on:
+                self._glow(img, ci, tails + [chmsl], cfg.night_lamp_on_bgr, cfg.night_lamp_glow)
+            else:  # tail lamps lit, the CHMSL (no tail function) dark
+                self._fill(img, ci, chmsl, cfg.night_chmsl_off_bgr)
+                self._glow(img, ci, tails, cfg.tail_lamp_bgr, cfg.tail_lamp_glow)
+            return
+        lamps = tails + [chmsl]
         if not lamps_on:
             for p in lamps:
-                self._fill(img, ci, p, color)
+                self._fill(img, ci, p, cfg.lamp_off_bgr)
             return
-        # lit lamps: a blurred halo under crisp lamps, limited to the lamps' neighbourhood
-        polys = [self._to_px(ci, p) for p in lamps]
+        self._glow(img, ci, lamps, cfg.lamp_on_bgr, cfg.lamp_glow)
+
+    def _glow(self, img, ci: int, lamps_m, color, glow: float) -> None:
+        """Lit lamps: a blurred halo of weight ``glow`` under the crisp lamps, limited to the
+        lamps' neighbourhood."""
+        polys = [self._to_px(ci, p) for p in lamps_m]
         polys = [p for p in polys if p is not None]
         if not polys:
             return
@@ -234,19 +326,36 @@ class SceneRenderer:
             k = 2 * pad + 1
             halo = cv2.GaussianBlur(mask, (k, k), 0).astype(np.float32) / 255.0
             roi = img[y0:y1, x0:x1].astype(np.float32)
-            glow = np.array(cfg.lamp_on_bgr, np.float32)
-            a = (halo * cfg.lamp_glow)[..., None]
-            img[y0:y1, x0:x1] = (roi * (1 - a) + glow * a).astype(np.uint8)
+            col = np.array(color, np.float32)
+            a = (halo * glow)[..., None]
+            img[y0:y1, x0:x1] = (roi * (1 - a) + col * a).astype(np.uint8)
         cv2.fillPoly(img, polys, color, lineType=cv2.LINE_AA, shift=_SHIFT)
 
+    def glare_x_m(self, ego_x_m: float) -> float:
+        """Where the oncoming car's headlights are (m ahead): it drives towards us as fast as we
+        drive, from 150 m to 5 m, then the next one comes."""
+        return 150.0 - (2.0 * ego_x_m) % 145.0
+
+    def _glare(self, img, ci: int, x_m: float) -> None:
+        cfg = self.config
+        discs = []
+        for y in (LANE_WIDTH_M - 0.75, LANE_WIDTH_M + 0.75):
+            a = np.linspace(0.0, 2 * math.pi, 12, endpoint=False)
+            discs.append(np.stack([np.full(12, x_m), y + 0.1 * np.cos(a),
+                                   0.7 + 0.1 * np.sin(a)], axis=1))
+        self._glow(img, ci, discs, cfg.glare_bgr, 0.9)
     def render(self, ego: EgoState, tgt: TargetState | None) -> list[np.ndarray]:
         """One BGR image per camera (tile size of the rig's calibration)."""
         images = []
         for ci, cam in enumerate(self.rig.cameras):
             img = self._background(cam, ci, ego.x_m)
-            if tgt is not None:
-                xr = tgt.x_m - ego.x_m
-                if xr < self.config.draw_distance_m:
-                    self._target(img, cam, ci, xr, tgt.y_m, tgt.brake_lamps)
+            xr = tgt.x_m - ego.x_m if tgt is not None else math.inf
+            xg = self.glare_x_m(ego.x_m) if self.config.night and self.config.glare else None
+            if xg is not None and xg >= xr:  # painter's order: the farther first
+                self._glare(img, ci, xg)
+            if xr < self.config.draw_distance_m:
+                self._target(img, cam, ci, xr, tgt.y_m, tgt.brake_lamps)
+            if xg is not None and xg < xr:
+                self._glare(img, ci, xg)
             images.append(img)
         return images

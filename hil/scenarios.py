@@ -48,6 +48,7 @@ __all__ = [
     "get_scenario",
     "lateral_offset_m",
     "motion_signature",
+    "night_matrix",
     "parse_assignments",
     "settable_keys",
 ]
@@ -91,6 +92,11 @@ class Scenario:
     # reported decided=False if cut (so a short duration_s does not cut an AEB test short)
     duration_s: float = 10.0
     expect_brake: bool = True  # False: a false-activation case, no brake request allowed
+    # light: True = at night. The render sensor draws a night scene (dark road and body lit by
+    # the ego's low beams, tail lamps always lit, brake lamps and CHMSL brighter, an oncoming
+    # car's headlights as glare) and every sensor's detector model adds its night box noise
+    # and dropouts (hil.sensors.SensorConfig.night_*)
+    night: bool = False
 
     def __post_init__(self) -> None:
         def finite(k):
@@ -185,8 +191,9 @@ def motion_signature(s: "Scenario") -> tuple:
     decides a run: CCRm at v runs exactly as CCRs at v - 20 km/h (same first brake TTC, same
     final gap; tests/test_hil_overlap.py runs the pair). The signature: relative speed, start
     gap, the target's speed profile (acceleration, when, by how much), its lateral geometry
-    (overlap, lane offset, lane change), the driver's pedal, the run's kind and
-    (false-activation cases, where it is a hard stop) its length.
+    (overlap, lane offset, lane change), the driver's pedal, the run's kind,
+    (false-activation cases, where it is a hard stop) its length, and day or night (another
+    image, another detector model).
     """
     final = _target_final_kmh(s)
     r6 = lambda x: round(x, 6)  # noqa: E731 - the same number typed two ways
@@ -196,7 +203,7 @@ def motion_signature(s: "Scenario") -> tuple:
             r6(s.target_accel_mps2), r6(s.target_accel_at_s) if s.target_accel_mps2 else 0.0,
             r6(final - s.target_speed_kmh) if math.isfinite(final) else math.inf,
             r6(s.target_start_y_m), lane, r6(s.accel_pedal_pct),
-            None if s.expect_brake else r6(s.duration_s), s.expect_brake)
+            None if s.expect_brake else r6(s.duration_s), s.expect_brake, s.night)
 
 
 def distinct_groups(scenarios: typing.Iterable["Scenario"]) -> list[list["Scenario"]]:
@@ -378,3 +385,16 @@ def euro_ncap_matrix(overlaps_pct: typing.Sequence[float] = OVERLAPS_PCT) -> lis
                 runs.append(replace(s, name=f"ccrb-{gap:.0f}m-{dec:.0f}mps2-{_pct_tag(ov)}"))
     runs.extend(s for s in SCENARIOS.values() if s.family == "false-activation")
     return runs
+
+
+def night_matrix() -> list[Scenario]:
+    """Night variants (``night=True``, run id ``night-`` + the day id) of the Euro NCAP tests at
+    100 % overlap: CCRs 10..50 km/h, CCRm 30..60 km/h, CCRb {12, 40 m} x {2, 6 m/s^2}, and every
+    false-activation case: 19 runs."""
+    day = {s.name: s for s in euro_ncap_matrix()}
+    names = [f"ccrs-{v}kmh-100pct" for v in range(10, 55, 10)]
+    names += [f"ccrm-{v}kmh-100pct" for v in range(30, 65, 10)]
+    names += [f"ccrb-{g}m-{d}mps2-100pct" for g in (12, 40) for d in (2, 6)]
+    names += [s.name for s in SCENARIOS.values() if s.family == "false-activation"]
+    return [replace(day[n], name=f"night-{n}", night=True,
+                    description=day[n].description + " (at night)") for n in names]

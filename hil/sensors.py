@@ -18,8 +18,10 @@ Projection of a box (8 corners, vehicle frame) into one camera:
 
 Detector imperfections, all configurable (``SensorConfig``) and seeded for reproducibility:
 box-edge noise sigma = noise_px + noise_rel_pct/100 * box size, random dropouts of a detection
-(``dropout_pct``), and a latency: a frame captured at t is delivered to perception at
-t + latency_s carrying ``timestamp_s = t`` (the capture time, as a real camera pipeline does).
+(``dropout_pct``; at night, ``night=True`` from ``Scenario.night``, the relative noise grows by
+``night_noise_rel_pct`` and the dropouts by ``night_dropout_pct``), and a latency: a frame
+captured at t is delivered to perception at t + latency_s carrying ``timestamp_s = t`` (the
+capture time, as a real camera pipeline does).
 """
 from __future__ import annotations
 
@@ -69,16 +71,24 @@ class SensorConfig:
     lamp_boxes: bool = False
     lamp_box_recall_pct: float = 90.0
     lamp_box_score: float = 0.8
+    # at night (Scenario.night) the car's body is dark and its edges are guessed from the lamps
+    # and what the low beams light: the box noise and the dropouts grow by these (a model
+    # assumption, not a measurement: no night detector data exist here)
+    night_noise_rel_pct: float = 1.5
+    night_dropout_pct: float = 3.0
     seed: int = 0
 
     def __post_init__(self) -> None:
         if not 1.0 <= self.fps_hz <= 240.0:
             raise ValueError("fps_hz must lie in 1..240")
-        for k in ("latency_s", "noise_px", "noise_rel_pct", "min_box_px", "near_m"):
+        for k in ("latency_s", "noise_px", "noise_rel_pct", "min_box_px", "near_m",
+                  "night_noise_rel_pct"):
             if not (math.isfinite(getattr(self, k)) and getattr(self, k) >= 0):
                 raise ValueError(f"{k} must be finite and >= 0")
         if not 0 <= self.dropout_pct <= 100:
             raise ValueError("dropout_pct must lie in 0..100")
+        if not 0 <= self.night_dropout_pct <= 100:
+            raise ValueError("night_dropout_pct must lie in 0..100")
         if not 0 < self.score <= 1:
             raise ValueError("score must lie in (0, 1]")
         if not 0 <= self.lamp_box_recall_pct <= 100:
@@ -177,8 +187,12 @@ class ObjectsSensor:
     """
 
     def __init__(self, config: SensorConfig = SensorConfig(), rig: RigCalibration | None = None,
-                 body: Body = TARGET_BODY) -> None:
+                 body: Body = TARGET_BODY, night: bool = False) -> None:
         self.config = config
+        self.night = night
+        self.noise_rel_pct = config.noise_rel_pct + (config.night_noise_rel_pct if night else 0)
+        self.dropout_pct = min(config.dropout_pct + (config.night_dropout_pct if night else 0),
+                               100.0)
         self.rig = rig if rig is not None else default_rig(config.tile_width_px,
                                                            config.tile_height_px)
         self.body = body
@@ -200,12 +214,12 @@ class ObjectsSensor:
         for tr in truths:
             if tiles_ok is not None and not tiles_ok[tr.camera_id]:
                 continue
-            if cfg.dropout_pct and self.rng.random() * 100.0 < cfg.dropout_pct:
+            if self.dropout_pct and self.rng.random() * 100.0 < self.dropout_pct:
                 self.dropped += 1
                 continue
             x1, y1, x2, y2 = tr.xyxy
             size = max(x2 - x1, y2 - y1)
-            sigma = cfg.noise_px + cfg.noise_rel_pct / 100.0 * size
+            sigma = cfg.noise_px + self.noise_rel_pct / 100.0 * size
             if sigma > 0:
                 n = self.rng.normal(0.0, sigma, 4)
                 x1, y1, x2, y2 = x1 + n[0], y1 + n[1], x2 + n[2], y2 + n[3]

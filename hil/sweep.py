@@ -7,6 +7,10 @@ Suites (:data:`SUITES`):
 
 * ``euro-ncap``: every Euro NCAP CCR test point at every overlap and every false-activation case
   (:func:`hil.scenarios.euro_ncap_matrix`), 126 runs; run id = scenario name.
+* ``night``: night variants (``Scenario.night``) of the Euro NCAP tests at 100 % overlap, CCRs
+  10..50 and CCRm 30..60 km/h in 10 km/h steps, the four CCRb, and the six false-activation
+  cases (:func:`hil.scenarios.night_matrix`), 19 runs; run id ``night-`` + the day id. Its
+  default sensor is ``render`` (:data:`SUITE_SENSORS`): the lamps are read from the pixels.
 * ``robustness``: the Euro NCAP tests at 100 % overlap (CCRs 10..50, CCRm 30..80, CCRb
   {12, 40 m} x {2, 6 m/s^2}) and the six false-activation cases, 30 scenarios, x sensor noise
   x seeds (:data:`ROBUSTNESS`): box jitter ``sensor.noise_rel_pct`` 0/5/10 % of the box size
@@ -64,17 +68,19 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 from hil.detection_quality import beside_table, pool
-from hil.scenarios import Scenario, euro_ncap_matrix
+from hil.scenarios import Scenario, euro_ncap_matrix, night_matrix
 from hil.sweep_engines import ENGINES, execute
 from hil.sweep_plots import write_robustness_plot, write_summary_plot
 from vcas.cli.params import merge
 from vcas.errors import UserError
 
-__all__ = ["ENGINES", "ROBUSTNESS", "SUITES", "VOLATILE_KEYS", "RunSpec", "SweepInterrupted",
+__all__ = ["ENGINES", "ROBUSTNESS", "SUITES", "SUITE_SENSORS", "VOLATILE_KEYS", "RunSpec", "SweepInterrupted",
            "error_row", "plan", "read_results", "run_sweep", "summarize", "summarize_noise",
            "write_robustness_plot", "write_summary_plot"]
 
-SUITES = ("euro-ncap", "robustness", "robustness-mini", "faults", "faults-mini")
+SUITES = ("euro-ncap", "night", "robustness", "robustness-mini", "faults", "faults-mini")
+#: a suite's sensor when the user names none (``--sensor``); the others use objects
+SUITE_SENSORS = {"night": "render"}
 
 #: per robustness suite: scenario filter, jitter %, dropout %, extra latency ms, seeds
 ROBUSTNESS = {
@@ -122,6 +128,8 @@ def plan(name: str, bench_data: dict | None = None) -> list[RunSpec]:
     """The runs of a suite, in suite order."""
     if name == "euro-ncap":
         return [RunSpec(s.name, s) for s in euro_ncap_matrix()]
+    if name == "night":
+        return [RunSpec(s.name, s) for s in night_matrix()]
     from hil.fault_suite import FAULT_SUITES
 
     if name in FAULT_SUITES:

@@ -121,11 +121,12 @@ def add_subparser(subparsers) -> argparse.ArgumentParser:
 def _common(p: argparse.ArgumentParser) -> None:
     p.add_argument("--scorer", default="ttc", choices=("ttc", "paper"),
                    help="risk scorer of the perception back end (default: ttc)")
-    p.add_argument("--sensor", default="objects", choices=("objects", "render", "camera"),
+    p.add_argument("--sensor", default=None, choices=("objects", "render", "camera"),
                    help="objects: projected 3D boxes -> Detections; render: synthetic frames -> "
                         "stitch -> oracle detector -> brake-light analysis on pixels; camera: "
                         "real car photos composited on a real road -> the real detector "
-                        "(yolox, ../shared; --bench camera.KEY=VALUE)")
+                        "(yolox, ../shared; --bench camera.KEY=VALUE). Default: objects; render "
+                        "at night (--set night=true, the night suite): lamps are read from pixels")
     p.add_argument("--config", type=Path, default=None, metavar="FILE",
                    help="vcas TOML config ([risk], [policy], [supervisor], [tracker], ...)")
     p.add_argument("--param", action="append", default=[], metavar="SECTION.KEY=VALUE",
@@ -223,6 +224,8 @@ def _run(args) -> int:
     from hil.scenarios import apply_overrides, get_scenario, parse_assignments
 
     scn = apply_overrides(get_scenario(args.scenario), parse_assignments(args.set))
+    if args.sensor is None:
+        args.sensor = "render" if scn.night else "objects"
     faults = parse_faults(args.fault)
     bus = parse_bus(None, *_bench_bus(args))
     bench, _ = _bench(args)
@@ -257,6 +260,10 @@ def _sweep(args) -> int:
 
     from hil.sweep import SweepInterrupted, run_sweep
 
+    from hil.sweep import SUITE_SENSORS
+
+    if args.sensor is None:
+        args.sensor = SUITE_SENSORS.get(args.suite, "objects")
     if args.jobs < 1:
         raise UserError(f"--jobs must be >= 1, got {args.jobs}")
     if args.address is not None and args.engine != "ray":

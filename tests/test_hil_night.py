@@ -197,3 +197,17 @@ def test_the_night_suite_runs_on_pixels_by_default(tmp_path, capsys):
     (row,) = s["runs"]
     # the lead brakes gently with its lamps lit: no brake request at night either
     assert row["scenario"] == "night-fa-lead-gentle-brake" and row["false_activation"] is False
+
+
+def test_the_lamp_pair_lets_night_ccrb_12m_6mps2_stop_in_time(tmp_path):
+    # the hardest night test: a lead 12 m ahead brakes at 6 m/s^2. The noisier night boxes
+    # alone see its deceleration too late; the lamp pair's rate and acceleration do not
+    # (vcas.lamp_scale). Both runs on the same sensor seed.
+    from vcas.config import AppConfig
+
+    scn = {s.name: s for s in night_matrix()}["night-ccrb-12m-6mps2-100pct"]
+    with_lamps = run(RunOptions(scn, tmp_path / "lamps", sensor="render", plot=False))
+    off = AppConfig({"brakelight": {"lamp_rate_at_night": False}}).validate()
+    without = run(RunOptions(scn, tmp_path / "box", sensor="render", plot=False, app_config=off))
+    assert with_lamps["outcome"] == "avoided" and with_lamps["min_gap_m"] > 0.5
+    assert without["outcome"] == "collision"

@@ -30,6 +30,11 @@ Per frame:
 5. Corridor overlap (vcas.risk.EgoCorridor) of every track's bottom edge.
 6. Brake lights (vcas.brakelight.BrakeLightAnalyzer) of confirmed vehicle tracks: those in the
    corridor first (nearest first), the rest of the per-frame crop budget in turn over the others.
+   By night (the stage's scene check) the tail-lamp pair's separation in each crop analysed
+   feeds vcas.lamp_scale, and where it gives a closing rate that rate is fused into the
+   track's ``rate_per_s`` / ``ttc_s`` (inverse-variance), and its closing acceleration into
+   ``closing_accel_mps2`` where its sigma is at most ``[brakelight] lamp_accel_max_std_mps2``:
+   the box of a dark car is a guess, its lit lamps are sharp. By day nothing changes.
 7. Risk (the configured scorer) from the confirmed tracks' :class:`~vcas.risk.TrackInfo`.
 """
 from __future__ import annotations
@@ -43,6 +48,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from vcas.brakelight import BrakeLightAnalyzer, BrakeLightConfig
+from vcas.lamp_scale import LampScale, fuse_rates
 from vcas.detect import DetectorConfig, role_of_label
 from vcas.errors import ConfigError, UserError
 from vcas.geometry import RigCalibration
@@ -104,6 +110,9 @@ class PerceptionBackend:
         self.tracker = DeepSortTracker(tracker, embedder=embedder)
         self.motion = MotionEstimator(rig, self.fps_hz, motion)
         self.brakelights = BrakeLightAnalyzer(brakelight)
+        self.lamp_scale = LampScale(brakelight.lamp_rate_window_s, brakelight.lamp_rate_min_points,
+                                    brakelight.lamp_rate_noise_rel, brakelight.lamp_accel_window_s,
+                                    brakelight.lamp_accel_min_points)
         self.scorer = scorer if isinstance(scorer, RiskScorer) else make_scorer(scorer, risk)
         self._corridors: dict[tuple, EgoCorridor] = {}
         self._rigs: dict[tuple, RigCalibration] = {}
@@ -153,6 +162,7 @@ class PerceptionBackend:
         self.tracker.reset()
         self.motion.reset()
         self.brakelights.reset()
+        self.lamp_scale.reset()
         self.scorer.reset()
         self._t_last = None
         self._roles.clear()
@@ -365,6 +375,7 @@ class PerceptionBackend:
         lights = self.brakelights.update(ids[order].tolist(), xyxy[order], cams[order],
                                          frame.image if isinstance(frame, StitchedFrame) else None,
                                          lamps, tile_ok, n_priority=int(in_corr[vidx].sum()))
+        lamp_rates = self._lamp_rates(ids[vidx].tolist(), t) if self.brakelights.night else {}
         t3 = time.perf_counter()
 
         # 7. risk. TrackInfo per confirmed track; the NaN -> None conversion is done per field
@@ -379,6 +390,8 @@ class PerceptionBackend:
             tsu_l = tsu[idx].tolist()
             for j, tid in enumerate(tids):
                 bl = lights.get(tid)
+                if tid in lamp_rates:  # by night: the lamp pair fused in (vcas.lamp_scale)
+                    self._fuse_lamps(cols, j, tid, t, lamp_rates[tid])
                 info[tid] = TrackInfo(
                     track_id=tid, camera_id=tcams[j], in_corridor=inc[j],
                     brake_light=bl.state if bl else "unknown",
@@ -393,6 +406,32 @@ class PerceptionBackend:
             risk.details["dropped_detections"] = dropped
             risk.details["cameras_ok"] = tuple(tile_ok[i] for i in range(len(tiles)))
         return PerceptionResult(tracks, info, risk, dropped, lamps)
+
+    def _fuse_lamps(self, cols: dict, j: int, tid: int, t: float, rate) -> None:
+        rho, sd = fuse_rates(cols["rate_per_s"][j], cols["rate_std_per_s"][j], *rate)
+        cols["rate_per_s"][j], cols["rate_std_per_s"][j] = rho, sd
+        cols["ttc_s"][j] = 1.0 / rho if rho > 0 else None
+        acc = self.lamp_scale.accel(tid, t, cols["range_m"][j])
+        if acc is not None and acc[1] <= self.configs["brakelight"].lamp_accel_max_std_mps2:
+            a, sa = fuse_rates(cols["closing_accel_mps2"][j], cols["closing_accel_std_mps2"][j],
+                               *acc)
+            cols["closing_accel_mps2"][j], cols["closing_accel_std_mps2"][j] = a, sa
+
+    def _lamp_rates(self, vehicle_ids: list, t: float) -> dict[int, tuple[float, float]]:
+        """By night: the separations the brake-light stage measured this frame -> the lamp
+        scale; track id -> (rho, sigma) for the vehicles whose pair gives a rate."""
+        if not self.configs["brakelight"].lamp_rate_at_night:
+            return {}
+        ls = self.lamp_scale
+        ls.forget_except(vehicle_ids)
+        for tid, sep in self.brakelights.separations.items():
+            ls.observe(tid, t, sep)
+        out = {}
+        for tid in self.brakelights.separations:
+            r = ls.rate(tid, t)
+            if r is not None:
+                out[tid] = r
+        return out
 
 
 def _rig_for(rig: RigCalibration, sizes_wh, cache: dict | None = None) -> RigCalibration:

@@ -43,6 +43,9 @@ OpenCV 8-bit HSV / Lab):
 
 Per track: the state switches to "on" when ``debounce_frames`` consecutive scores are >=
 ``on_score``, back to "off" after as many scores <= ``off_score``; "unknown" until a first score.
+By night (``lamp_rate_at_night``) the analyser also measures, in each crop it analyses, the
+separation of the tail-lamp pair's weighted centres (:attr:`BrakeLightAnalyzer.separations`),
+from which :mod:`vcas.lamp_scale` derives a closing rate and acceleration.
 The analysis is capped at ``max_analyses_per_frame`` crops per frame: the tracks in the ego
 corridor first, nearest first; what is left of the budget goes to the other tracks in turn, frame
 after frame. A track not analysed in a frame keeps its last state.
@@ -106,6 +109,17 @@ class BrakeLightConfig:
     analysis_width_px: int = 48  # crops are shrunk by an integer factor to about this width
     min_box_height_px: float = 12.0  # smaller vehicles are not analysed
     max_analyses_per_frame: int = 1  # crops per frame: in-path tracks first, then in turn
+    # by night, the closing rate from the growth of the tail-lamp pair's separation
+    # (vcas.lamp_scale), fused into the track's rate where the pair is seen
+    lamp_rate_at_night: bool = True
+    lamp_rate_window_s: float = 0.3
+    lamp_rate_min_points: int = 5
+    lamp_rate_noise_rel: float = 0.004  # floor of the residual of the inverse separation
+    # and the closing acceleration from its parabola, where that is this precise (its sigma
+    # grows with the range: far away the lamps say little about an acceleration)
+    lamp_accel_window_s: float = 0.5
+    lamp_accel_min_points: int = 9
+    lamp_accel_max_std_mps2: float = 1.5
 
     def __post_init__(self) -> None:
         if self.source not in ("auto", "detector", "classical", "off"):
@@ -113,6 +127,10 @@ class BrakeLightConfig:
         for f in dataclasses.fields(self):
             v = getattr(self, f.name)
             if isinstance(v, str):
+                continue
+            if f.name == "lamp_rate_at_night":
+                if not isinstance(v, bool):
+                    raise ValueError(f"lamp_rate_at_night must be true or false, got {v!r}")
                 continue
             if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v):
                 raise ValueError(f"{f.name} must be a finite number, got {v!r}")
@@ -130,6 +148,14 @@ class BrakeLightConfig:
             raise ValueError("red_hue_max_deg must lie in (0, 90)")
         if self.rise_ratio_on <= 1:
             raise ValueError("rise_ratio_on must be > 1")
+        if not self.lamp_rate_window_s > 0 or self.lamp_rate_noise_rel <= 0:
+            raise ValueError("lamp_rate_window_s and lamp_rate_noise_rel must be > 0")
+        if not isinstance(self.lamp_rate_min_points, int) or self.lamp_rate_min_points < 3:
+            raise ValueError("lamp_rate_min_points must be an integer >= 3")
+        if not isinstance(self.lamp_accel_min_points, int) or self.lamp_accel_min_points < 4:
+            raise ValueError("lamp_accel_min_points must be an integer >= 4")
+        if not self.lamp_accel_window_s > 0 or not self.lamp_accel_max_std_mps2 > 0:
+            raise ValueError("lamp_accel_window_s and lamp_accel_max_std_mps2 must be > 0")
         for k in ("debounce_frames", "analysis_width_px", "max_analyses_per_frame",
                   "night_check_frames"):
             if not isinstance(getattr(self, k), int) or getattr(self, k) < 1:
@@ -384,12 +410,21 @@ class BrakeLightAnalyzer:
         self._rotation = 0
         self._night: bool | None = None
         self._frames_since_scene = 0
+        #: by night: track id -> its tail-lamp pair's separation (frame px, None: no pair) in
+        #: the crops analysed by the last update (vcas.lamp_scale)
+        self.separations: dict[int, float | None] = {}
+
+    @property
+    def night(self) -> bool:
+        """What the last scene check said (False before the first frame with an image)."""
+        return bool(self._night)
 
     def reset(self) -> None:
         self._tracks.clear()
         self._rotation = 0
         self._night = None
         self._frames_since_scene = 0
+        self.separations = {}
 
     def forget_except(self, keep_ids: Iterable[int]) -> None:
         keep = set(int(k) for k in keep_ids)
@@ -443,6 +478,8 @@ class BrakeLightAnalyzer:
         cfg = self.config
         ids = [int(t) for t in track_ids]
         out = {t: self.state(t) for t in ids}
+        if self.separations:
+            self.separations = {}
         if cfg.source == "off" or not ids:
             return out
         boxes = np.asarray(xyxy, dtype=float).reshape(-1, 4)
@@ -484,7 +521,14 @@ class BrakeLightAnalyzer:
             xb, yb = min(iw, int(math.ceil(x2))), min(ih, int(math.ceil(y2)))
             if xb - xa < 4 or yb - ya < 4:
                 continue
-            out[tid] = self.observe_crop(tid, image[ya:yb, xa:xb], night)[0]
+            crop = image[ya:yb, xa:xb]
+            out[tid], obs = self.observe_crop(tid, crop, night)
+            if night and cfg.lamp_rate_at_night:
+                from vcas.lamp_scale import pair_separation_px
+
+                shrink = max(1, int(round(crop.shape[1] / cfg.analysis_width_px)))
+                self.separations[tid] = None if obs.pair is None else pair_separation_px(
+                    image, (xa, ya), obs.pair, shrink)
             budget -= 1
             if i >= n_first:
                 self._rotation += 1

@@ -207,7 +207,7 @@ def test_the_lamp_pair_lets_night_ccrb_12m_6mps2_stop_in_time(tmp_path):
 
     scn = {s.name: s for s in night_matrix()}["night-ccrb-12m-6mps2-100pct"]
     with_lamps = run(RunOptions(scn, tmp_path / "lamps", sensor="render", plot=False))
-    off = AppConfig({"brakelight": {"lamp_rate_at_night": False}}).validate()
+    off = AppConfig({"brakelight": {"lamp_rate": "off"}}).validate()
     without = run(RunOptions(scn, tmp_path / "box", sensor="render", plot=False, app_config=off))
     assert with_lamps["outcome"] == "avoided" and with_lamps["min_gap_m"] > 0.5
     assert without["outcome"] == "collision"

@@ -170,7 +170,7 @@ def test_bad_settings_are_refused(kw):
 
 @pytest.mark.parametrize("kw", [{"lamp_rate_window_s": 0.0}, {"lamp_rate_min_points": 2},
                                 {"lamp_accel_min_points": 3}, {"lamp_accel_max_std_mps2": 0.0},
-                                {"lamp_rate_at_night": 1}, {"lamp_rate_noise_rel": -1.0}])
+                                {"lamp_rate": "day"}, {"lamp_rate_noise_rel": -1.0}])
 def test_bad_brakelight_lamp_settings_are_refused(kw):
     with pytest.raises(ValueError):
         BrakeLightConfig(**kw)
@@ -206,7 +206,7 @@ def _approach(night: bool, lamps_at_night: bool = True, v: float = 40 / 3.6, gap
     of every frame from 30 m to 8 m."""
     rnd = SceneRenderer(RIG, RenderConfig(night=night, glare=False))
     be = PerceptionBackend(RIG, 30.0, "ttc",
-                           brakelight=BrakeLightConfig(lamp_rate_at_night=lamps_at_night))
+                           brakelight=BrakeLightConfig(lamp_rate="night" if lamps_at_night else "off"))
     rng = np.random.default_rng(7)
     errs = []
     for k in range(130):

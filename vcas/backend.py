@@ -30,7 +30,7 @@ Per frame:
 5. Corridor overlap (vcas.risk.EgoCorridor) of every track's bottom edge.
 6. Brake lights (vcas.brakelight.BrakeLightAnalyzer) of confirmed vehicle tracks: those in the
    corridor first (nearest first), the rest of the per-frame crop budget in turn over the others.
-   By night (the stage's scene check) the tail-lamp pair's separation in each crop analysed
+   By night (the stage's scene check; ``[brakelight] lamp_rate``) the tail-lamp pair's separation in each crop analysed
    feeds vcas.lamp_scale, and where it gives a closing rate that rate is fused into the
    track's ``rate_per_s`` / ``ttc_s`` (inverse-variance), and its closing acceleration into
    ``closing_accel_mps2`` where its sigma is at most ``[brakelight] lamp_accel_max_std_mps2``:
@@ -375,7 +375,8 @@ class PerceptionBackend:
         lights = self.brakelights.update(ids[order].tolist(), xyxy[order], cams[order],
                                          frame.image if isinstance(frame, StitchedFrame) else None,
                                          lamps, tile_ok, n_priority=int(in_corr[vidx].sum()))
-        lamp_rates = self._lamp_rates(ids[vidx].tolist(), t) if self.brakelights.night else {}
+        lamp_rates = self._lamp_rates(ids[vidx].tolist(), t) if self.brakelights.separations \
+            else {}
         t3 = time.perf_counter()
 
         # 7. risk. TrackInfo per confirmed track; the NaN -> None conversion is done per field
@@ -418,10 +419,9 @@ class PerceptionBackend:
             cols["closing_accel_mps2"][j], cols["closing_accel_std_mps2"][j] = a, sa
 
     def _lamp_rates(self, vehicle_ids: list, t: float) -> dict[int, tuple[float, float]]:
-        """By night: the separations the brake-light stage measured this frame -> the lamp
-        scale; track id -> (rho, sigma) for the vehicles whose pair gives a rate."""
-        if not self.configs["brakelight"].lamp_rate_at_night:
-            return {}
+        """The separations the brake-light stage measured this frame (by night, or always:
+        ``[brakelight] lamp_rate``) -> the lamp scale; track id -> (rho, sigma) for the vehicles
+        whose pair gives a rate."""
         ls = self.lamp_scale
         ls.forget_except(vehicle_ids)
         for tid, sep in self.brakelights.separations.items():

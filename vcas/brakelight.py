@@ -43,7 +43,7 @@ OpenCV 8-bit HSV / Lab):
 
 Per track: the state switches to "on" when ``debounce_frames`` consecutive scores are >=
 ``on_score``, back to "off" after as many scores <= ``off_score``; "unknown" until a first score.
-By night (``lamp_rate_at_night``) the analyser also measures, in each crop it analyses, the
+By night (``lamp_rate = "night"``, the default; ``"always"``: by day too) the analyser also measures, in each crop it analyses, the
 separation of the tail-lamp pair's weighted centres (:attr:`BrakeLightAnalyzer.separations`),
 from which :mod:`vcas.lamp_scale` derives a closing rate and acceleration.
 The analysis is capped at ``max_analyses_per_frame`` crops per frame: the tracks in the ego
@@ -109,9 +109,9 @@ class BrakeLightConfig:
     analysis_width_px: int = 48  # crops are shrunk by an integer factor to about this width
     min_box_height_px: float = 12.0  # smaller vehicles are not analysed
     max_analyses_per_frame: int = 1  # crops per frame: in-path tracks first, then in turn
-    # by night, the closing rate from the growth of the tail-lamp pair's separation
-    # (vcas.lamp_scale), fused into the track's rate where the pair is seen
-    lamp_rate_at_night: bool = True
+    # the closing rate from the growth of the tail-lamp pair's separation (vcas.lamp_scale),
+    # fused into the track's rate where the pair is seen: "night" (default), "always", "off"
+    lamp_rate: str = "night"
     lamp_rate_window_s: float = 0.3
     lamp_rate_min_points: int = 5
     lamp_rate_noise_rel: float = 0.004  # floor of the residual of the inverse separation
@@ -124,13 +124,11 @@ class BrakeLightConfig:
     def __post_init__(self) -> None:
         if self.source not in ("auto", "detector", "classical", "off"):
             raise ValueError(f"source must be 'auto', 'detector', 'classical' or 'off', got {self.source!r}")
+        if self.lamp_rate not in ("night", "always", "off"):
+            raise ValueError(f"lamp_rate must be 'night', 'always' or 'off', got {self.lamp_rate!r}")
         for f in dataclasses.fields(self):
             v = getattr(self, f.name)
             if isinstance(v, str):
-                continue
-            if f.name == "lamp_rate_at_night":
-                if not isinstance(v, bool):
-                    raise ValueError(f"lamp_rate_at_night must be true or false, got {v!r}")
                 continue
             if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v):
                 raise ValueError(f"{f.name} must be a finite number, got {v!r}")
@@ -523,7 +521,7 @@ class BrakeLightAnalyzer:
                 continue
             crop = image[ya:yb, xa:xb]
             out[tid], obs = self.observe_crop(tid, crop, night)
-            if night and cfg.lamp_rate_at_night:
+            if cfg.lamp_rate == "always" or (night and cfg.lamp_rate == "night"):
                 from vcas.lamp_scale import pair_separation_px
 
                 shrink = max(1, int(round(crop.shape[1] / cfg.analysis_width_px)))

@@ -13,7 +13,8 @@ What is drawn, per camera tile (painter's order, far to near):
     the target box: its visible faces (rear, and a side when the camera is beside it), on the
     rear face a window, bumper, number plate, tyres, two tail lamps and a centre high-mounted
     stop lamp (CHMSL). The lamps are dim red when off and bright red with a glow when the target
-    brakes (``TargetState.brake_lamps``).
+    brakes (``TargetState.brake_lamps``); a lit turn indicator (``TargetState.indicator``, it
+    blinks before and during a lane change) is amber, below the tail lamp of its side.
 
 At night (``RenderConfig.night``, from ``Scenario.night``) the same scene is dark and lit by the
 ego's low beams: the road, its markings and the target's body are the day colours scaled by the
@@ -80,6 +81,8 @@ class RenderConfig:
     night_lamp_on_bgr: tuple[int, int, int] = (150, 150, 255)  # brake lamps: over-exposed
     night_lamp_glow: float = 0.85
     night_chmsl_off_bgr: tuple[int, int, int] = (12, 12, 30)
+    indicator_bgr: tuple[int, int, int] = (0, 160, 255)  # a lit turn indicator: amber
+    night_indicator_bgr: tuple[int, int, int] = (70, 200, 255)
     glare: bool = True  # the oncoming car's headlights
     glare_bgr: tuple[int, int, int] = (235, 245, 255)
 
@@ -258,7 +261,7 @@ class SceneRenderer:
         return img
 
     def _target(self, img, cam: CameraCalibration, ci: int, xr: float, yc: float,
-                lamps_on: bool) -> None:
+                lamps_on: bool, indicator: str = "") -> None:
         cfg, b = self.config, self.body
         xf = xr + b.length_m
         yl, yr = yc + b.width_m / 2, yc - b.width_m / 2
@@ -290,6 +293,11 @@ class SceneRenderer:
             self._fill(img, ci, rear(y0 - 0.05, y0 - 0.3, 0.0, 0.32), paint((25, 25, 25)))
         tails = [rear(yl - 0.04, yl - 0.36, 0.74, 0.94), rear(yr + 0.36, yr + 0.04, 0.74, 0.94)]
         chmsl = rear(yc + 0.22, yc - 0.22, h - 0.07, h - 0.02)
+        if indicator:  # the lit turn indicator, below the tail lamp of its side
+            y0 = yl - 0.04 if indicator == "left" else yr + 0.30
+            self._glow(img, ci, [rear(y0, y0 - 0.26, 0.56, 0.68)],
+                       cfg.night_indicator_bgr if cfg.night else cfg.indicator_bgr,
+                       cfg.night_lamp_glow if cfg.night else cfg.tail_lamp_glow)
         if cfg.night:
             if lamps_on:
                 self._glow(img, ci, tails + [chmsl], cfg.night_lamp_on_bgr, cfg.night_lamp_glow)
@@ -354,7 +362,7 @@ class SceneRenderer:
             if xg is not None and xg >= xr:  # painter's order: the farther first
                 self._glare(img, ci, xg)
             if xr < self.config.draw_distance_m:
-                self._target(img, cam, ci, xr, tgt.y_m, tgt.brake_lamps)
+                self._target(img, cam, ci, xr, tgt.y_m, tgt.brake_lamps, tgt.indicator)
             if xg is not None and xg < xr:
                 self._glare(img, ci, xg)
             images.append(img)

@@ -48,6 +48,8 @@ __all__ = [
 ]
 
 BRAKE_LAMP_DECEL_MPS2 = 0.3  # brake lamps light when the target decelerates harder than this
+INDICATOR_HZ = 1.5  # turn indicators flash at 1-2 Hz (UN R48: 90 +- 30 flashes a minute)
+INDICATOR_LEAD_S = 1.0  # a driver indicates this long before the lane change starts
 
 
 @dataclass(frozen=True, slots=True)
@@ -71,6 +73,10 @@ class TargetState:
     speed_mps: float
     accel_mps2: float
     brake_lamps: bool
+    # the turn indicator lamp lit at this instant: "left" (+y side), "right" or "" (blinking:
+    # lit half of each 1 / INDICATOR_HZ period, from INDICATOR_LEAD_S before a lane change
+    # until it ends)
+    indicator: str = ""
 
 
 @dataclass(slots=True)
@@ -149,6 +155,10 @@ class TargetScript:
         y = self.y0
         if self.lc_at >= 0:
             y += self.lc_m * _smooth_step((t_s - self.lc_at) / self.lc_dur)
+            since = t_s - (self.lc_at - INDICATOR_LEAD_S)
+            if (0.0 <= since <= INDICATOR_LEAD_S + self.lc_dur
+                    and (since * INDICATOR_HZ) % 1.0 < 0.5):
+                return TargetState(t_s, x, y, v, acc, lamps, "left" if self.lc_m > 0 else "right")
         return TargetState(t_s, x, y, v, acc, lamps)
 
 

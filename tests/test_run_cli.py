@@ -418,7 +418,7 @@ def test_detections_outside_every_tile_are_counted_in_the_summary(tmp_path, caps
 # -- --save-tracks and the risk totals of the summary -----------------------------------------
 TRACK_FIELDS = {"id", "box", "camera_id", "label", "score", "confirmed", "time_since_update",
                 "role", "range_m", "lateral_m", "closing_speed_mps", "ttc_s", "speed_kmh",
-                "brake_light", "in_corridor", "confidence"}
+                "brake_light", "indicator", "in_corridor", "confidence"}
 
 
 def test_save_tracks_logs_every_frame_and_the_summary_counts_the_risk(tmp_path, capsys):

@@ -374,7 +374,8 @@ class PerceptionBackend:
         self.brakelights.forget_except(ids[vidx].tolist())
         lights = self.brakelights.update(ids[order].tolist(), xyxy[order], cams[order],
                                          frame.image if isinstance(frame, StitchedFrame) else None,
-                                         lamps, tile_ok, n_priority=int(in_corr[vidx].sum()))
+                                         lamps, tile_ok, n_priority=int(in_corr[vidx].sum()),
+                                         timestamp_s=t)
         lamp_rates = self._lamp_rates(ids[vidx].tolist(), t) if self.brakelights.separations \
             else {}
         t3 = time.perf_counter()
@@ -396,7 +397,8 @@ class PerceptionBackend:
                 info[tid] = TrackInfo(
                     track_id=tid, camera_id=tcams[j], in_corridor=inc[j],
                     brake_light=bl.state if bl else "unknown",
-                    brake_light_score=bl.score if bl else 0.0, corridor_overlap=ovl[j],
+                    brake_light_score=bl.score if bl else 0.0,
+                    indicator=bl.indicator if bl else "none", corridor_overlap=ovl[j],
                     time_since_update=tsu_l[j], role=roles[idx[j]],
                     **{name: col[j] for name, col in cols.items()})
         risk = self.scorer.assess(info, t, k, ego_speed_mps=self._ego_speed())

@@ -54,6 +54,7 @@ from __future__ import annotations
 
 import dataclasses
 import math
+from collections import deque
 from collections.abc import Iterable, Mapping, Sequence
 from dataclasses import dataclass
 
@@ -62,11 +63,13 @@ import numpy as np
 from vcas.types import Detections
 
 __all__ = [
+    "INDICATORS",
     "BrakeLightAnalyzer",
     "BrakeLightConfig",
     "BrakeLightState",
     "RearLampObservation",
     "analyze_rear",
+    "blinking",
     "match_lamp_boxes",
     "observation_score",
     "scene_value",
@@ -109,6 +112,20 @@ class BrakeLightConfig:
     analysis_width_px: int = 48  # crops are shrunk by an integer factor to about this width
     min_box_height_px: float = 12.0  # smaller vehicles are not analysed
     max_analyses_per_frame: int = 1  # crops per frame: in-path tracks first, then in turn
+    # turn indicators: amber (hue in degrees), lit on a side when amber covers at least
+    # indicator_min_frac of the crop there; blinking = at least indicator_min_flashes flashes
+    # in indicator_window_s, each flash and each pause between lasting indicator_min_phase_s
+    # .. indicator_max_phase_s (1-2 Hz at about half on), the last one ending at most
+    # indicator_max_phase_s ago
+    amber_hue_min_deg: float = 25.0
+    amber_hue_max_deg: float = 50.0
+    amber_min_saturation_u8: int = 120
+    amber_min_value_u8: int = 130
+    indicator_min_frac: float = 0.003
+    indicator_window_s: float = 2.5  # two flashes at the slowest legal 1 Hz, with slack
+    indicator_min_flashes: int = 2
+    indicator_min_phase_s: float = 0.12
+    indicator_max_phase_s: float = 0.8
     # the closing rate from the growth of the tail-lamp pair's separation (vcas.lamp_scale),
     # fused into the track's rate where the pair is seen: "night" (default), "always", "off"
     lamp_rate: str = "night"
@@ -160,6 +177,17 @@ class BrakeLightConfig:
                 raise ValueError(f"{k} must be an integer >= 1")
         if self.analysis_width_px < 16:
             raise ValueError("analysis_width_px must be >= 16")
+        if not 0 <= self.amber_hue_min_deg < self.amber_hue_max_deg <= 90:
+            raise ValueError("amber hue must be 0 <= amber_hue_min_deg < amber_hue_max_deg <= 90")
+        if not self.amber_hue_min_deg > self.red_hue_max_deg:
+            raise ValueError("amber_hue_min_deg must lie above red_hue_max_deg (amber is not red)")
+        if not 0 < self.indicator_min_phase_s < self.indicator_max_phase_s:
+            raise ValueError("indicator phases must be 0 < indicator_min_phase_s < "
+                             "indicator_max_phase_s")
+        if not isinstance(self.indicator_min_flashes, int) or self.indicator_min_flashes < 1:
+            raise ValueError("indicator_min_flashes must be an integer >= 1")
+        if not self.indicator_window_s > self.indicator_min_phase_s:
+            raise ValueError("indicator_window_s must exceed indicator_min_phase_s")
 
 
 @dataclass(frozen=True, slots=True)
@@ -174,6 +202,10 @@ class RearLampObservation:
     pair_value_u8: float  # V (about the 75th percentile) of the pair, 0 without a pair
     chmsl_value_u8: float
     n_blobs: int
+    # amber (turn indicator) pixels left and right of the pair's axis (the crop's centre
+    # without a pair), as fractions of the crop's area
+    amber_left_frac: float = 0.0
+    amber_right_frac: float = 0.0
 
 
 @dataclass(frozen=True, slots=True)
@@ -181,14 +213,19 @@ class BrakeLightState:
     state: str  # "on" | "off" | "unknown"
     score: float  # latest score 0..1
     source: str = ""  # "detector" | "classical" | ""
+    indicator: str = "none"  # a blinking turn indicator: "left" | "right" | "hazard" | "none"
 
     def __post_init__(self) -> None:
         if self.state not in ("on", "off", "unknown"):
             raise ValueError(f"state must be on/off/unknown, got {self.state!r}")
+        if self.indicator not in INDICATORS:
+            raise ValueError(f"indicator must be one of {', '.join(INDICATORS)}, got "
+                             f"{self.indicator!r}")
         if not (math.isfinite(self.score) and 0 <= self.score <= 1):
             raise ValueError(f"score must lie in [0, 1], got {self.score!r}")
 
 
+INDICATORS = ("none", "left", "right", "hazard")
 _UNKNOWN = BrakeLightState("unknown", 0.0)
 _KERNEL5 = np.ones((5, 5), np.uint8)
 
@@ -239,13 +276,27 @@ def analyze_rear(crop_bgr: np.ndarray, config: BrakeLightConfig = BrakeLightConf
         night = scene_value(crop, 1) < cfg.night_scene_value_u8
     hsv = cv2.cvtColor(crop, cv2.COLOR_BGR2HSV)
     val = np.ascontiguousarray(hsv[..., 2])
+    amber = cv2.inRange(hsv, (int(cfg.amber_hue_min_deg / 2), cfg.amber_min_saturation_u8,
+                              cfg.amber_min_value_u8), (int(cfg.amber_hue_max_deg / 2), 255, 255))
+    n_amber = cv2.countNonZero(amber)
+
+    def sides(axis: float) -> tuple[float, float]:
+        if not n_amber:
+            return 0.0, 0.0
+        k = min(max(int(round(axis)), 0), W)
+        left = cv2.countNonZero(amber[:, :k]) if k > 0 else 0
+        return left / (W * H), (n_amber - left) / (W * H)
+
+    def plain(energy: float = 0.0, n_found: int = 0) -> RearLampObservation:
+        return RearLampObservation(0.0, energy, bool(night), None, None, 0.0, 0.0, n_found,
+                                   *sides(W / 2.0))
     hmax = int(cfg.red_hue_max_deg / 2.0)
     lo_s, lo_v = cfg.red_min_saturation_u8, cfg.lamp_min_value_u8
     # masks stay OpenCV uint8 (0 / 255): its mask operations cost far less than numpy's here
     red = cv2.bitwise_or(cv2.inRange(hsv, (0, lo_s, lo_v), (hmax, 255, 255)),
                          cv2.inRange(hsv, (180 - hmax, lo_s, lo_v), (180, 255, 255)))
     if not cv2.countNonZero(red):
-        return RearLampObservation(0.0, 0.0, bool(night), None, None, 0.0, 0.0, 0)
+        return plain()
     # Lab a* only where HSV already says red, through OpenCV's float path (its 8-bit Lab is
     # several times slower on a pixel list); 8-bit a* = float a* + 128
     red_flat = red.reshape(-1)
@@ -254,7 +305,7 @@ def analyze_rear(crop_bgr: np.ndarray, config: BrakeLightConfig = BrakeLightConf
     a_star = cv2.cvtColor(cand, cv2.COLOR_BGR2Lab)[0, :, 1] + 128.0
     red_flat[idx[a_star < cfg.red_min_a_star_u8]] = 0
     if not cv2.countNonZero(red):
-        return RearLampObservation(0.0, 0.0, bool(night), None, None, 0.0, 0.0, 0)
+        return plain()
     # the over-exposed core of a lit lamp is white but enclosed by red: a closing of the red mask
     # fills it, while a white body next to the lamp stays outside (zero border: the closing must
     # not bridge a lamp to the crop's edge)
@@ -276,7 +327,7 @@ def analyze_rear(crop_bgr: np.ndarray, config: BrakeLightConfig = BrakeLightConf
     area = [float(r[cv2.CC_STAT_AREA]) for r in stats]
     blobs = [i for i in range(1, n) if area[i] >= min_area]
     if not blobs:
-        return RearLampObservation(0.0, energy, bool(night), None, None, 0.0, 0.0, n - 1)
+        return plain(energy, n - 1)
     # a blob's brightness = mean + 0.67 std of its V (the 75th percentile of a normal spread):
     # robust to its blurred rim (a thin CHMSL is mostly rim after resizing) and to a glint
     cnt = np.maximum(np.asarray(area), 1.0)
@@ -333,10 +384,12 @@ def analyze_rear(crop_bgr: np.ndarray, config: BrakeLightConfig = BrakeLightConf
     chmsl_cue = _lin(chmsl_v, lo, hi) if chmsl is not None else 0.0
     wsum = w_pair + cfg.weight_chmsl
     score = (w_pair * pair_cue + cfg.weight_chmsl * chmsl_cue) / wsum if wsum > 0 else 0.0
+    amber_l, amber_r = sides(axis)
     return RearLampObservation(
         score=float(min(1.0, max(0.0, score))), energy=energy, night=bool(night),
         pair=(box(best[0]), box(best[1])) if best else None, chmsl=chmsl,
-        pair_value_u8=pair_v, chmsl_value_u8=chmsl_v, n_blobs=len(blobs))
+        pair_value_u8=pair_v, chmsl_value_u8=chmsl_v, n_blobs=len(blobs),
+        amber_left_frac=amber_l, amber_right_frac=amber_r)
 
 
 def observation_score(obs: RearLampObservation, baseline_energy: float | None,
@@ -387,8 +440,36 @@ def match_lamp_boxes(vehicle_xyxy: np.ndarray, vehicle_cam: np.ndarray, lamps: D
     return out
 
 
+def blinking(samples: Iterable[tuple[float, bool]], now_s: float,
+             config: BrakeLightConfig = BrakeLightConfig()) -> bool:
+    """Whether a lamp seen lit / unlit at the times of ``samples`` (``(t_s, lit)``, in time
+    order) blinks as a turn indicator does, now: within the last ``indicator_window_s`` at
+    least ``indicator_min_flashes`` flashes whose start was seen, every flash and pause seen
+    whole lasting ``indicator_min_phase_s`` .. ``indicator_max_phase_s``, and the phase going
+    on now no longer than that (a lamp that stays lit or dark has stopped blinking). A phase
+    lasts from its first sample to the first sample of the next one."""
+    cfg = config
+    runs: list[list] = []  # [lit, t_first, t_next]
+    for t, lit in samples:
+        if now_s - t > cfg.indicator_window_s + 1e-9:
+            continue
+        if runs and runs[-1][0] == lit:
+            continue
+        if runs:
+            runs[-1][2] = t
+        runs.append([bool(lit), t, None])
+    lo, hi = cfg.indicator_min_phase_s, cfg.indicator_max_phase_s
+    if sum(1 for r in runs[1:] if r[0]) < cfg.indicator_min_flashes:
+        return False
+    # the first phase may have begun before the window, the last is still going
+    if any(not lo <= r[2] - r[1] <= hi for r in runs[1:-1]):
+        return False
+    return now_s - runs[-1][1] <= hi
+
+
 class _TrackLamp:
-    __slots__ = ("state", "score", "streak", "baseline", "source", "public")
+    __slots__ = ("state", "score", "streak", "baseline", "source", "public", "amber",
+                 "indicator")
 
     def __init__(self) -> None:
         self.state = "unknown"
@@ -397,6 +478,8 @@ class _TrackLamp:
         self.baseline: float | None = None
         self.source = ""
         self.public = _UNKNOWN  # the last BrakeLightState handed out
+        self.amber: deque = deque(maxlen=256)  # (t_s, left lit, right lit), the classical route
+        self.indicator = "none"
 
 
 class BrakeLightAnalyzer:
@@ -453,25 +536,32 @@ class BrakeLightAnalyzer:
         if energy is not None and energy > 0 and s.state == "off" and score <= cfg.off_score:
             s.baseline = energy if s.baseline is None else \
                 (1 - cfg.baseline_alpha) * s.baseline + cfg.baseline_alpha * energy
-        s.public = BrakeLightState(s.state, s.score, s.source)
+        s.public = BrakeLightState(s.state, s.score, s.source, s.indicator)
         return s.public
 
-    def observe_crop(self, track_id: int, crop_bgr: np.ndarray, night: bool | None = None
+    def observe_crop(self, track_id: int, crop_bgr: np.ndarray, night: bool | None = None,
+                     timestamp_s: float | None = None
                      ) -> tuple[BrakeLightState, RearLampObservation]:
+        """One crop of the track: its score into the debounce; with ``timestamp_s`` its amber
+        lamps into the indicator detection too."""
         obs = analyze_rear(crop_bgr, self.config, night)
+        if timestamp_s is not None:
+            self._indicate(track_id, timestamp_s, obs)
         s = self._tracks.get(int(track_id))
         score = observation_score(obs, s.baseline if s else None, self.config)
         return self.observe(track_id, score, "classical", obs.energy), obs
 
     def update(self, track_ids: Sequence[int], xyxy: np.ndarray, camera_ids: Sequence[int],
                image: np.ndarray | None = None, lamps: Detections | None = None,
-               tile_ok: Mapping[int, bool] | None = None, n_priority: int | None = None
-               ) -> dict[int, BrakeLightState]:
+               tile_ok: Mapping[int, bool] | None = None, n_priority: int | None = None,
+               timestamp_s: float | None = None) -> dict[int, BrakeLightState]:
         """One frame. ``track_ids`` / ``xyxy`` (frame pixels) / ``camera_ids`` in priority order;
         ``image`` the stitched frame (for the classical route), ``lamps`` brake_on/off boxes.
         The crop budget goes to the tracks in order; with ``n_priority`` given, the first
         ``n_priority`` tracks come first every frame and the budget left over rotates over the
         others from frame to frame (so every track is looked at now and then).
+        With ``timestamp_s`` (the frame's) the amber lamps seen in each crop analysed feed the
+        track's turn-indicator detection (:func:`blinking`).
         Returns the state of every track passed (tracks not analysed keep their last state)."""
         cfg = self.config
         ids = [int(t) for t in track_ids]
@@ -520,7 +610,7 @@ class BrakeLightAnalyzer:
             if xb - xa < 4 or yb - ya < 4:
                 continue
             crop = image[ya:yb, xa:xb]
-            out[tid], obs = self.observe_crop(tid, crop, night)
+            out[tid], obs = self.observe_crop(tid, crop, night, timestamp_s)
             if cfg.lamp_rate == "always" or (night and cfg.lamp_rate == "night"):
                 from vcas.lamp_scale import pair_separation_px
 
@@ -531,6 +621,19 @@ class BrakeLightAnalyzer:
             if i >= n_first:
                 self._rotation += 1
         return out
+
+    def _indicate(self, track_id: int, t_s: float, obs: RearLampObservation) -> None:
+        """The track's indicator from the amber lamps of its crops over time."""
+        cfg = self.config
+        s = self._tracks.setdefault(int(track_id), _TrackLamp())
+        s.amber.append((float(t_s), obs.amber_left_frac >= cfg.indicator_min_frac,
+                        obs.amber_right_frac >= cfg.indicator_min_frac))
+        while s.amber and t_s - s.amber[0][0] > cfg.indicator_window_s + 1e-9:
+            s.amber.popleft()
+        left = blinking(((t, lf) for t, lf, _ in s.amber), t_s, cfg)
+        right = blinking(((t, rt) for t, _, rt in s.amber), t_s, cfg)
+        s.indicator = "hazard" if left and right else "left" if left else \
+            "right" if right else "none"
 
     def classify_image(self, image: np.ndarray, box: Sequence[float] | None = None
                        ) -> tuple[BrakeLightState, RearLampObservation]:

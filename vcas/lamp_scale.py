@@ -163,7 +163,7 @@ class LampScale:
         if fit is None or not fit[0][0] > 0:
             return None
         (u0, u1), (_, s1) = fit
-        return -u1 / u0, s1 / u0
+        return float(-u1 / u0), float(s1 / u0)
 
     def accel(self, track_id: int, t_s: float, range_m: float | None
               ) -> tuple[float, float] | None:
@@ -178,4 +178,4 @@ class LampScale:
         if fit is None or not fit[0][0] > 0:
             return None
         (u0, _, u2), (_, _, s2) = fit
-        return -2.0 * u2 / u0 * range_m, 2.0 * s2 / u0 * range_m
+        return float(-2.0 * u2 / u0 * range_m), float(2.0 * s2 / u0 * range_m)

@@ -97,8 +97,8 @@ def draw_overlay(frame: StitchedFrame, detections: Detections | None = None,
     * tiles: camera name, "NO SIGNAL" on a blank (``ok=False``) tile, seams between tiles;
     * detections (thin boxes, class and score) when there are no tracks for them;
     * tracks: ``#id class``, and from ``info[track_id]`` (any object with optional attributes
-      ``speed_kmh``, ``ttc_s``, ``range_m``, ``brake_light``) speed, range and TTC; the risk's
-      target track is drawn thick in red;
+      ``speed_kmh``, ``ttc_s``, ``range_m``, ``brake_light``, ``indicator``) speed, range, TTC,
+      a lit brake light and a blinking indicator; the risk's target track is drawn thick in red;
     * the banner: ``banner`` if given, else :func:`banner_for` the risk;
     * ``status``: a small line at the bottom left (frame, fps).
     """
@@ -139,6 +139,10 @@ def draw_overlay(frame: StitchedFrame, detections: Detections | None = None,
                         parts.append(s)
                 if getattr(ti, "brake_light", None) == "on":
                     parts.append("BRAKE LIGHT")
+                ind = getattr(ti, "indicator", "none")
+                if ind in ("left", "right", "hazard"):
+                    parts.append({"left": "<< INDICATOR", "right": "INDICATOR >>",
+                                  "hazard": "HAZARD"}[ind])
             _label(img, "  ".join(parts), x1, y1, colour, 0.42)
     chosen = (banner, _RED) if banner else banner_for(risk)
     if chosen:

@@ -190,10 +190,12 @@ def track_record(fr: "FrameResult", scorer: Any = None) -> dict:
             row.update(role=ti.role, range_m=_num(ti.range_m), lateral_m=_num(ti.lateral_m),
                        closing_speed_mps=_num(ti.closing_speed_mps), ttc_s=_num(ti.ttc_s),
                        speed_kmh=_num(ti.speed_kmh), brake_light=ti.brake_light,
-                       in_corridor=bool(ti.in_corridor), confidence=round(conf, 4))
+                       indicator=ti.indicator, in_corridor=bool(ti.in_corridor),
+                       confidence=round(conf, 4))
         else:  # tentative: no motion estimate yet
             row.update(role=None, range_m=None, lateral_m=None, closing_speed_mps=None,
-                       ttc_s=None, speed_kmh=None, brake_light="unknown", in_corridor=None,
+                       ttc_s=None, speed_kmh=None, brake_light="unknown", indicator="none",
+                       in_corridor=None,
                        confidence=0.0)
         rows.append(row)
     out = {"frame_index": int(fr.frame.frame_index), "timestamp_s": round(fr.frame.timestamp_s, 6),

@@ -181,6 +181,7 @@ class TrackInfo:
     in_corridor: bool = False
     brake_light: str = "unknown"  # "on" | "off" | "unknown"
     brake_light_score: float = 0.0
+    indicator: str = "none"  # a blinking turn indicator: "left" | "right" | "hazard" | "none"
     closing_accel_mps2: float | None = None  # + closing faster
     closing_accel_std_mps2: float | None = None
     corridor_overlap: float = 0.0  # 0..1
@@ -213,6 +214,8 @@ class TrackInfo:
             raise ValueError(f"brake_light must be on/off/unknown, got {self.brake_light!r}")
         if not (math.isfinite(self.brake_light_score) and 0 <= self.brake_light_score <= 1):
             raise ValueError("brake_light_score must lie in [0, 1]")
+        if self.indicator not in ("none", "left", "right", "hazard"):
+            raise ValueError(f"indicator must be none/left/right/hazard, got {self.indicator!r}")
         if not (math.isfinite(self.corridor_overlap) and 0 <= self.corridor_overlap <= 1):
             raise ValueError("corridor_overlap must lie in [0, 1]")
         if self.time_since_update < 0:

@@ -469,7 +469,7 @@ def blinking(samples: Iterable[tuple[float, bool]], now_s: float,
 
 class _TrackLamp:
     __slots__ = ("state", "score", "streak", "baseline", "source", "public", "amber",
-                 "indicator")
+                 "amber_seen_s", "indicator")
 
     def __init__(self) -> None:
         self.state = "unknown"
@@ -479,6 +479,7 @@ class _TrackLamp:
         self.source = ""
         self.public = _UNKNOWN  # the last BrakeLightState handed out
         self.amber: deque = deque(maxlen=256)  # (t_s, left lit, right lit), the classical route
+        self.amber_seen_s: float | None = None  # the last analysis that saw amber lit
         self.indicator = "none"
 
 
@@ -626,10 +627,16 @@ class BrakeLightAnalyzer:
         """The track's indicator from the amber lamps of its crops over time."""
         cfg = self.config
         s = self._tracks.setdefault(int(track_id), _TrackLamp())
-        s.amber.append((float(t_s), obs.amber_left_frac >= cfg.indicator_min_frac,
-                        obs.amber_right_frac >= cfg.indicator_min_frac))
+        lit_l = obs.amber_left_frac >= cfg.indicator_min_frac
+        lit_r = obs.amber_right_frac >= cfg.indicator_min_frac
+        s.amber.append((float(t_s), lit_l, lit_r))
+        if lit_l or lit_r:
+            s.amber_seen_s = float(t_s)
         while s.amber and t_s - s.amber[0][0] > cfg.indicator_window_s + 1e-9:
             s.amber.popleft()
+        if s.amber_seen_s is None or t_s - s.amber_seen_s > cfg.indicator_window_s:
+            s.indicator = "none"  # no amber in the window (the common case): nothing blinks
+            return
         left = blinking(((t, lf) for t, lf, _ in s.amber), t_s, cfg)
         right = blinking(((t, rt) for t, _, rt in s.amber), t_s, cfg)
         s.indicator = "hazard" if left and right else "left" if left else \

@@ -1,13 +1,15 @@
 """``vcas hil``: the closed-loop HIL bench.
 
     vcas hil list [--all]
-    vcas hil run SCENARIO [--set key=value ...] [--scorer ttc|paper] [--sensor objects|render]
-                 [--bus virtual|socketcan:CH | -i IFACE -c CH] [--fault NAME[:ARG][@WHEN] ...]
-                 [--out DIR] [--realtime] [--config FILE] [--param section.key=value ...]
-                 [--bench key=value ...] [--trace NAME] [--no-plot] [--json]
-    vcas hil sweep euro-ncap|robustness|robustness-mini [--jobs N] [--engine pool|ray]
-                 [--address ADDR] [--resume] [--out DIR] [--scorer ...] [--sensor ...]
-                 [--config FILE] [--param ...] [--bench ...] [--plots] [--only PREFIX ...] [--json]
+    vcas hil run SCENARIO [--set key=value ...] [--scorer ttc|paper]
+                 [--sensor objects|render|camera] [--bus virtual|socketcan:CH | -i IFACE -c CH]
+                 [--fault NAME[:ARG][@WHEN] ...] [--out DIR] [--realtime] [--config FILE]
+                 [--param section.key=value ...] [--bench key=value ...] [--trace NAME]
+                 [--no-plot] [--json]
+    vcas hil sweep euro-ncap|night|robustness|robustness-mini|faults|faults-mini [--jobs N]
+                 [--engine pool|ray] [--address ADDR] [--resume] [--out DIR] [--scorer ...]
+                 [--sensor ...] [--config FILE] [--param ...] [--bench ...] [--plots]
+                 [--only PREFIX ...] [--json]
 
 See README "Closed-loop HIL bench". Every user mistake (unknown scenario, bad --set / --fault / --param,
 a fault timed at or after the scenario's duration_s, --out naming a file, --only naming no run) is
@@ -77,10 +79,13 @@ def add_subparser(subparsers) -> argparse.ArgumentParser:
     run.set_defaults(func=_run)
 
     sw = sub.add_parser(
-        "sweep", help="run a whole test suite (euro-ncap, robustness, faults) on a process pool "
-                      "or Ray",
+        "sweep", help="run a whole test suite (euro-ncap, night, robustness, faults) on a process "
+                      "pool or Ray",
         description="Run every run of a suite: euro-ncap (every CCRs, CCRm, CCRb test at every "
-                    "overlap and every false-activation case, 126 runs), robustness (the Euro "
+                    "overlap and every false-activation case, 126 runs), night (their night twins "
+                    "at 100 % overlap, CCRs 10..50, CCRm 30..60 km/h, the CCRb and the "
+                    "false-activation cases, 19 runs, on the render sensor by default), "
+                    "robustness (the Euro "
                     "NCAP tests at 100 % overlap and the false-activation cases x box jitter "
                     "0/5/10 % x dropouts 0/10/20 % x extra latency 0/50/100/150 ms x 2 seeds, "
                     "2160 runs), robustness-mini (24 runs), faults (every fault kind at its "
@@ -89,7 +94,8 @@ def add_subparser(subparsers) -> argparse.ArgumentParser:
                     "OUT/faults.md, .csv and faults_summary.md) or faults-mini (3 runs). Rows "
                     "stream into OUT/results.jsonl as runs finish; OUT/summary.json and "
                     "OUT/summary.png at the end, also after Ctrl-C (for the runs that finished).")
-    sw.add_argument("suite", help="euro-ncap, robustness, robustness-mini, faults or faults-mini")
+    sw.add_argument("suite", help="euro-ncap, night, robustness, robustness-mini, faults or "
+                                  "faults-mini")
     sw.add_argument("--jobs", type=int, default=2, metavar="N",
                     help="worker processes, or Ray CPUs of a local Ray (default 2)")
     sw.add_argument("--engine", default="pool", choices=("pool", "ray"),

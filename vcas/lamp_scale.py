@@ -143,7 +143,10 @@ class LampScale:
             return
         q.append((float(t_s), float(separation_px)))
 
-    def _series(self, track_id: int, t_s: float, window_s: float, min_points: int):
+    def _fitted(self, track_id: int, t_s: float, window_s: float, min_points: int,
+                degree: int):
+        """The fit of degree ``degree`` through the inverse separations of the last
+        ``window_s`` (u_k = s_last / s_k, tau = t_k - t_s), or None."""
         q = self._seen.get(int(track_id))
         if not q:
             return None
@@ -152,15 +155,13 @@ class LampScale:
             return None
         tau = np.array([t for t, _ in pts]) - t_s
         s_last = pts[-1][1]
-        return tau, np.array([s_last / sep for _, sep in pts])
+        fit = _fit(tau, np.array([s_last / sep for _, sep in pts]), degree, self.noise_rel)
+        return fit if fit is not None and fit[0][0] > 0 else None
 
     def rate(self, track_id: int, t_s: float) -> tuple[float, float] | None:
         """(rho 1/s, sigma 1/s) now, from the analyses of the last window_s, or None."""
-        ser = self._series(track_id, t_s, self.window_s, self.min_points)
-        if ser is None:
-            return None
-        fit = _fit(*ser, 1, self.noise_rel)
-        if fit is None or not fit[0][0] > 0:
+        fit = self._fitted(track_id, t_s, self.window_s, self.min_points, 1)
+        if fit is None:
             return None
         (u0, u1), (_, s1) = fit
         return float(-u1 / u0), float(s1 / u0)
@@ -171,11 +172,8 @@ class LampScale:
         inverse separations of the last accel_window_s, or None."""
         if range_m is None or not (math.isfinite(range_m) and range_m > 0):
             return None
-        ser = self._series(track_id, t_s, self.accel_window_s, self.accel_min_points)
-        if ser is None:
-            return None
-        fit = _fit(*ser, 2, self.noise_rel)
-        if fit is None or not fit[0][0] > 0:
+        fit = self._fitted(track_id, t_s, self.accel_window_s, self.accel_min_points, 2)
+        if fit is None:
             return None
         (u0, _, u2), (_, _, s2) = fit
         return float(-2.0 * u2 / u0 * range_m), float(2.0 * s2 / u0 * range_m)

@@ -228,3 +228,26 @@ def test_the_cli_says_what_is_missing_in_one_line(tmp_path):
     assert p.returncode == 2, p.stderr
     lines = p.stderr.strip().splitlines()
     assert len(lines) == 1 and "needs the dashcam pictures" in lines[0] and not p.stdout
+
+
+@needs_pictures
+@pytest.mark.parametrize("sprite", [0, 1, 2])
+def test_one_picture_of_a_photo_real_target_gives_its_lamp_state(sprite):
+    # issue 15, item 3: pictures whose lamp state is known (real car rears, their annotated
+    # lamps lit by the camera sensor); the single-picture mode (no history, no debounce) reads
+    # them right at 8-40 m on the camera sensor's 1280x720 tiles
+    from dataclasses import replace
+
+    from vcas.brakelight import BrakeLightAnalyzer
+
+    cs = CameraSensor(default_rig(1280, 720), replace(CameraConfig(), sprite=sprite),
+                      SensorConfig(tile_width_px=1280, tile_height_px=720))
+    ego = EgoState(0.0, 10.0)
+    for x in (8.0, 15.0, 25.0, 40.0):
+        for lit in (False, True):
+            tgt = TargetState(0.0, x, 0.0, 0.0, 0.0, lit)
+            state, obs = BrakeLightAnalyzer().classify_image(cs.render(ego, tgt)[1],
+                                                             cs.rear_box(1, ego, tgt))
+            assert state.state == ("on" if lit else "off"), (x, lit, state.score)
+            if lit:
+                assert obs.pair is not None  # from the tail-lamp pair

@@ -19,12 +19,12 @@ What is drawn, per camera tile (painter's order, far to near):
 At night (``RenderConfig.night``, from ``Scenario.night``) the same scene is dark and lit by the
 ego's low beams: the road, its markings and the target's body are the day colours scaled by the
 beam's illumination ``L(x) = beam_peak min(1, (beam_full_m / x)^2)`` at their distance x ahead
-(0 beyond ``beam_reach_m``, never below ``night_ambient`` on the body); the tail lamps are lit in every
-frame (dim red with a small glow), the brake lamps brighter and over-exposed with a larger glow,
-and the CHMSL, which has no tail-lamp function, is lit only while the target brakes. An
-oncoming car's headlights (two white discs with a bloom, in the next lane to the left, 0.7 m
-up) sweep from 150 m towards the ego as glare; nothing detects that car (the oracle knows only
-the target), it is there to be ignored by the lamp analysis.
+(0 beyond ``beam_reach_m``, never below ``night_ambient`` on the body); the tail lamps are lit
+in every frame (dim red with a small glow), the brake lamps brighter and over-exposed with a
+larger glow, and the CHMSL, which has no tail-lamp function, is lit only while the target
+brakes. An oncoming car's headlights (two white discs with a bloom, in the next lane to the
+left, 0.7 m up) sweep from 150 m towards the ego as glare; nothing detects that car (the oracle
+knows only the target), it is there to be ignored by the lamp analysis.
 
 Polygons lying partly behind a camera are clipped against its near plane (Sutherland-Hodgman in
 camera coordinates) before projection, so side cameras render cars beside the ego correctly.

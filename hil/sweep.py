@@ -74,7 +74,8 @@ from hil.sweep_plots import write_robustness_plot, write_summary_plot
 from vcas.cli.params import merge
 from vcas.errors import UserError
 
-__all__ = ["ENGINES", "ROBUSTNESS", "SUITES", "SUITE_SENSORS", "VOLATILE_KEYS", "RunSpec", "SweepInterrupted",
+__all__ = ["ENGINES", "ROBUSTNESS", "SUITES", "SUITE_SENSORS", "VOLATILE_KEYS", "RunSpec",
+           "SweepInterrupted",
            "error_row", "plan", "read_results", "run_sweep", "summarize", "summarize_noise",
            "write_robustness_plot", "write_summary_plot"]
 

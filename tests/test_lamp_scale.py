@@ -36,7 +36,8 @@ def _pair_image(left_c: float, right_c: float, w: float = 6.0):
 
 
 def _boxes(left_c, right_c, w=6.0):
-    return ((left_c - w / 2, 20.0, left_c + w / 2, 26.0), (right_c - w / 2, 20.0, right_c + w / 2, 26.0))
+    return ((left_c - w / 2, 20.0, left_c + w / 2, 26.0),
+            (right_c - w / 2, 20.0, right_c + w / 2, 26.0))
 
 
 # -- step 1: separation -------------------------------------------------------------------------
@@ -205,8 +206,8 @@ def _approach(night: bool, lamps_at_night: bool = True, v: float = 40 / 3.6, gap
     """A CCRs approach rendered at night or by day, boxes with 3 % edge noise: the TTC error
     of every frame from 30 m to 8 m."""
     rnd = SceneRenderer(RIG, RenderConfig(night=night, glare=False))
-    be = PerceptionBackend(RIG, 30.0, "ttc",
-                           brakelight=BrakeLightConfig(lamp_rate="night" if lamps_at_night else "off"))
+    cfg = BrakeLightConfig(lamp_rate="night" if lamps_at_night else "off")
+    be = PerceptionBackend(RIG, 30.0, "ttc", brakelight=cfg)
     rng = np.random.default_rng(7)
     errs = []
     for k in range(130):

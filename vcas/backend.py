@@ -30,11 +30,12 @@ Per frame:
 5. Corridor overlap (vcas.risk.EgoCorridor) of every track's bottom edge.
 6. Brake lights (vcas.brakelight.BrakeLightAnalyzer) of confirmed vehicle tracks: those in the
    corridor first (nearest first), the rest of the per-frame crop budget in turn over the others.
-   By night (the stage's scene check; ``[brakelight] lamp_rate``) the tail-lamp pair's separation in each crop analysed
-   feeds vcas.lamp_scale, and where it gives a closing rate that rate is fused into the
-   track's ``rate_per_s`` / ``ttc_s`` (inverse-variance), and its closing acceleration into
-   ``closing_accel_mps2`` where its sigma is at most ``[brakelight] lamp_accel_max_std_mps2``:
-   the box of a dark car is a guess, its lit lamps are sharp. By day nothing changes.
+   By night (the stage's scene check; ``[brakelight] lamp_rate``) the tail-lamp pair's
+   separation in each crop analysed feeds vcas.lamp_scale, and where it gives a closing rate
+   that rate is fused into the track's ``rate_per_s`` / ``ttc_s`` (inverse-variance), and its
+   closing acceleration into ``closing_accel_mps2`` where its sigma is at most
+   ``[brakelight] lamp_accel_max_std_mps2``: the box of a dark car is a guess, its lit lamps
+   are sharp. By day nothing changes (unless ``lamp_rate = "always"``).
 7. Risk (the configured scorer) from the confirmed tracks' :class:`~vcas.risk.TrackInfo`.
 """
 from __future__ import annotations
@@ -48,10 +49,10 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from vcas.brakelight import BrakeLightAnalyzer, BrakeLightConfig
-from vcas.lamp_scale import LampScale, fuse_rates
 from vcas.detect import DetectorConfig, role_of_label
 from vcas.errors import ConfigError, UserError
 from vcas.geometry import RigCalibration
+from vcas.lamp_scale import LampScale, fuse_rates
 from vcas.motion import MotionConfig, MotionEstimator, check_frame_rate
 from vcas.risk import EgoCorridor, RiskConfig, RiskScorer, TrackInfo, make_scorer
 from vcas.track import DeepSortTracker, Embedder, TrackerConfig
@@ -392,7 +393,7 @@ class PerceptionBackend:
             tsu_l = tsu[idx].tolist()
             for j, tid in enumerate(tids):
                 bl = lights.get(tid)
-                if tid in lamp_rates:  # by night: the lamp pair fused in (vcas.lamp_scale)
+                if tid in lamp_rates:  # the lamp pair fused in (vcas.lamp_scale)
                     self._fuse_lamps(cols, j, tid, t, lamp_rates[tid])
                 info[tid] = TrackInfo(
                     track_id=tid, camera_id=tcams[j], in_corridor=inc[j],

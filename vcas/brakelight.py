@@ -43,9 +43,11 @@ OpenCV 8-bit HSV / Lab):
 
 Per track: the state switches to "on" when ``debounce_frames`` consecutive scores are >=
 ``on_score``, back to "off" after as many scores <= ``off_score``; "unknown" until a first score.
-By night (``lamp_rate = "night"``, the default; ``"always"``: by day too) the analyser also measures, in each crop it analyses, the
-separation of the tail-lamp pair's weighted centres (:attr:`BrakeLightAnalyzer.separations`),
-from which :mod:`vcas.lamp_scale` derives a closing rate and acceleration.
+By night (``lamp_rate = "night"``, the default; ``"always"``: by day too) the analyser also
+measures, in each crop it analyses, the separation of the tail-lamp pair's weighted centres
+(:attr:`BrakeLightAnalyzer.separations`), from which :mod:`vcas.lamp_scale` derives a closing
+rate and acceleration. With the frame's timestamp the amber lamps of each crop also feed the
+track's turn-indicator detection (:func:`blinking`: left, right, hazard).
 The analysis is capped at ``max_analyses_per_frame`` crops per frame: the tracks in the ego
 corridor first, nearest first; what is left of the budget goes to the other tracks in turn, frame
 after frame. A track not analysed in a frame keeps its last state.
@@ -142,7 +144,8 @@ class BrakeLightConfig:
         if self.source not in ("auto", "detector", "classical", "off"):
             raise ValueError(f"source must be 'auto', 'detector', 'classical' or 'off', got {self.source!r}")
         if self.lamp_rate not in ("night", "always", "off"):
-            raise ValueError(f"lamp_rate must be 'night', 'always' or 'off', got {self.lamp_rate!r}")
+            raise ValueError(f"lamp_rate must be 'night', 'always' or 'off', "
+                             f"got {self.lamp_rate!r}")
         for f in dataclasses.fields(self):
             v = getattr(self, f.name)
             if isinstance(v, str):
@@ -492,8 +495,8 @@ class BrakeLightAnalyzer:
         self._rotation = 0
         self._night: bool | None = None
         self._frames_since_scene = 0
-        #: by night: track id -> its tail-lamp pair's separation (frame px, None: no pair) in
-        #: the crops analysed by the last update (vcas.lamp_scale)
+        #: by night (or always, ``lamp_rate``): track id -> its tail-lamp pair's separation
+        #: (frame px, None: no pair) in the crops analysed by the last update (vcas.lamp_scale)
         self.separations: dict[int, float | None] = {}
 
     @property

@@ -166,9 +166,7 @@ class Camera(_Node):
         self.oracle = None
         if kind == "render":
             from hil.oracle import OracleDetector
-            from hil.render import SceneRenderer
-
-            from hil.render import RenderConfig
+            from hil.render import RenderConfig, SceneRenderer
 
             self.renderer = SceneRenderer(rig, RenderConfig(night=night))
             self.oracle = OracleDetector(self.sensor)

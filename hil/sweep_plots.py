@@ -137,9 +137,9 @@ def write_summary_plot(path: Path, summary: dict) -> None:
                  label="relative impact speed at contact (km/h)")
     _fa_table(fig.add_subplot(gs[1, 1]), [r for r in rows if r["family"] == "false-activation"])
     t = summary["totals"]
-    head = "Euro NCAP sweep" + (" (INTERRUPTED: "
-                                f"{summary.get('finished_runs')}/{summary.get('planned_runs')} runs)"
-                                if summary.get("interrupted") else "")
+    head = "Night sweep" if summary.get("suite") == "night" else "Euro NCAP sweep"
+    if summary.get("interrupted"):
+        head += f" (INTERRUPTED: {summary.get('finished_runs')}/{summary.get('planned_runs')} runs)"
     fig.suptitle(f"{head}, scorer {summary['scorer']}, sensor {summary['sensor']}: "
                  f"{t['avoided']}/{t['scored_tests']} avoided, {t['collisions']} collisions, "
                  f"{t['false_activations']}/{t['false_activation_cases']} false activations, "

@@ -38,8 +38,11 @@ mf4-venv: $(MF4_VENV)/.installed
 demo: venv
 	$(VENV)/bin/vcas hil run ccrs --set ego_speed_kmh=40 --out out/demo
 
+# TEST_ARGS: extra pytest arguments (.ci/run passes --ignore for the files its coverage gate
+# runs anyway, so that CI runs every test once)
+TEST_ARGS ?=
 test: venv test-mf4
-	$(PY) -m pytest -m "not socketcan" -q
+	$(PY) -m pytest -m "not socketcan" -q $(TEST_ARGS)
 
 # the MF4 tests (skipped in the main venv, which has no asammdf)
 test-mf4: mf4-venv

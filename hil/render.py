@@ -112,6 +112,7 @@ class SceneRenderer:
         self.body = body
         self._axes = []
         self._static_cache: dict[int, np.ndarray] = {}
+        self._bands: list | None = None  # night: the beam's bands (_beam_bands)
         for cam in rig.cameras:
             right, down, fwd = cam._axes()  # the calibration's own rotation
             self._axes.append((np.stack([right, down, fwd]), cam.position_m))
@@ -192,13 +193,10 @@ class SceneRenderer:
                 self._fill(img, ci, self._ground_quad(-8.0, far, y - 0.08, y + 0.08),
                            cfg.marking_bgr)
         else:  # the beam's pool of light on the road and its edge lines, in bands of distance
-            for x0, x1 in self._beam_bands(-8.0, far):
-                xm = max(x0, 0.0) + (x1 - max(x0, 0.0)) / 2
-                self._fill(img, ci, self._ground_quad(x0, x1, -half - 0.5, half + 0.5),
-                           self._lit(cfg.road_bgr, cfg.night_road_bgr, xm))
+            for x0, x1, road, marking in self._beam_bands():
+                self._fill(img, ci, self._ground_quad(x0, x1, -half - 0.5, half + 0.5), road)
                 for y in (-half, half):
-                    self._fill(img, ci, self._ground_quad(x0, x1, y - 0.08, y + 0.08),
-                               self._lit(cfg.marking_bgr, cfg.night_road_bgr, xm))
+                    self._fill(img, ci, self._ground_quad(x0, x1, y - 0.08, y + 0.08), marking)
         self._static_cache[ci] = img
         return img
 
@@ -218,16 +216,25 @@ class SceneRenderer:
         k = max(self.illumination(x_m), floor)
         return tuple(int(round(d + (c - d) * k)) for c, d in zip(day_bgr, dark_bgr))
 
-    def _beam_bands(self, x_min: float, x_max: float) -> list[tuple[float, float]]:
-        """Distance bands over which the beam's light is drawn as one colour (narrow where it
-        changes fast); the last reaches ``x_max``."""
-        edges = [x_min, self.config.beam_full_m]
-        x = self.config.beam_full_m
-        while x < self.config.beam_reach_m:
-            x *= 1.15
-            edges.append(min(x, self.config.beam_reach_m))
-        edges.append(x_max)
-        return [(a, b) for a, b in zip(edges, edges[1:]) if b > a]
+    def _beam_bands(self) -> list[tuple[float, float, tuple, tuple]]:
+        """``(x0, x1, road colour, marking colour)`` of the distance bands over which the beam's
+        light is drawn as one colour (narrow where it changes fast), from 8 m behind to the
+        draw distance; each band lit as at its middle (of its part ahead). Worked out once."""
+        if self._bands is None:
+            cfg = self.config
+            edges = [-8.0, cfg.beam_full_m]
+            x = cfg.beam_full_m
+            while x < cfg.beam_reach_m:
+                x *= 1.15
+                edges.append(min(x, cfg.beam_reach_m))
+            edges.append(cfg.draw_distance_m)
+            self._bands = []
+            for x0, x1 in zip(edges, edges[1:]):
+                if x1 > x0:
+                    xm = max(x0, 0.0) + (x1 - max(x0, 0.0)) / 2
+                    self._bands.append((x0, x1, self._lit(cfg.road_bgr, cfg.night_road_bgr, xm),
+                                        self._lit(cfg.marking_bgr, cfg.night_road_bgr, xm)))
+        return self._bands
 
     def _background(self, cam: CameraCalibration, ci: int, ego_x_m: float) -> np.ndarray:
         cfg = self.config
@@ -250,14 +257,12 @@ class SceneRenderer:
                 self._fill_many(img, ci, quads, cfg.marking_bgr)
             else:  # each dash in the colour of the beam's band its middle lies in
                 mid = np.repeat(xs + cfg.dash_m / 2, len(ys))
-                bands = self._beam_bands(-8.0, cfg.draw_distance_m)
-                which = np.searchsorted([b for _, b in bands], mid)
-                for k, (x0, x1) in enumerate(bands):
+                bands = self._beam_bands()
+                which = np.searchsorted([band[1] for band in bands], mid)
+                for k, band in enumerate(bands):
                     sel = which == k
                     if sel.any():
-                        xm = max(x0, 0.0) + (x1 - max(x0, 0.0)) / 2
-                        self._fill_many(img, ci, quads[sel],
-                                        self._lit(cfg.marking_bgr, cfg.night_road_bgr, xm))
+                        self._fill_many(img, ci, quads[sel], band[3])
         return img
 
     def _target(self, img, cam: CameraCalibration, ci: int, xr: float, yc: float,
@@ -345,13 +350,11 @@ class SceneRenderer:
         return 150.0 - (2.0 * ego_x_m) % 145.0
 
     def _glare(self, img, ci: int, x_m: float) -> None:
-        cfg = self.config
-        discs = []
-        for y in (LANE_WIDTH_M - 0.75, LANE_WIDTH_M + 0.75):
-            a = np.linspace(0.0, 2 * math.pi, 12, endpoint=False)
-            discs.append(np.stack([np.full(12, x_m), y + 0.1 * np.cos(a),
-                                   0.7 + 0.1 * np.sin(a)], axis=1))
-        self._glow(img, ci, discs, cfg.glare_bgr, 0.9)
+        a = np.linspace(0.0, 2 * math.pi, 12, endpoint=False)
+        discs = [np.stack([np.full(12, x_m), y + 0.1 * np.cos(a), 0.7 + 0.1 * np.sin(a)], axis=1)
+                 for y in (LANE_WIDTH_M - 0.75, LANE_WIDTH_M + 0.75)]
+        self._glow(img, ci, discs, self.config.glare_bgr, 0.9)
+
     def render(self, ego: EgoState, tgt: TargetState | None) -> list[np.ndarray]:
         """One BGR image per camera (tile size of the rig's calibration)."""
         images = []

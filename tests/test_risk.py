@@ -290,6 +290,10 @@ def test_ttb_boundaries():
     assert time_to_brake_s(20.0, 10.0, 0.0, A, T, m) == pytest.approx(19.5 / 10 - 10 / 18 - T)
     # a lead braking from equal speed closes in
     assert time_to_brake_s(12.0, 0.0, 6.0, A, T, m) < time_to_brake_s(40.0, 0.0, 6.0, A, T, m) < 5
+    # ... but a denormal deceleration (a K underflows to 0) is no braking: never, not a
+    # ZeroDivisionError (found by hypothesis: r 0.75, v 0, a 5e-324)
+    assert time_to_brake_s(0.75, 0.0, 5e-324, A, 0.315, m) == math.inf
+    assert time_to_brake_s(20.0, 0.0, 1e-12, A, T, m) > 1e5  # tiny but representable: far off
     # a_req reaches A exactly when TTB reaches 0
     for r, v, a in ((20.0, 10.0, 0.0), (12.0, 2.0, 3.0), (30.0, 15.0, -0.5)):
         lo, hi = 0.6, r

@@ -62,7 +62,12 @@ def time_to_brake_s(range_m: float, closing_speed_mps: float, closing_accel_mps2
             return -T
         if disc < 0.0:
             return math.inf  # closing, but the relative motion stops (a < 0) before D reaches 0
-        return K / (v + math.sqrt(disc)) - T
+        den = v + math.sqrt(disc)
+        if den <= 0.0:
+            # v = 0 and a K underflowed to 0 (a denormal a): the root sqrt(K / a) is beyond any
+            # float, i.e. no collision predicted, as for a = 0
+            return math.inf
+        return K / den - T
     # opening now: only a lead that brakes (a > 0) turns it round, at s0 = -v / a; the same
     # quadratic's larger root is the first one after s0
     if a <= 0.0:

@@ -189,7 +189,6 @@ class ObjectsSensor:
     def __init__(self, config: SensorConfig = SensorConfig(), rig: RigCalibration | None = None,
                  body: Body = TARGET_BODY, night: bool = False) -> None:
         self.config = config
-        self.night = night
         self.noise_rel_pct = config.noise_rel_pct + (config.night_noise_rel_pct if night else 0)
         self.dropout_pct = min(config.dropout_pct + (config.night_dropout_pct if night else 0),
                                100.0)

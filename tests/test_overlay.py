@@ -79,6 +79,18 @@ def test_track_label_grows_with_the_info_it_shows():
     assert _label_width(full, f.image, rows) > _label_width(plain, f.image, rows) + 50
 
 
+@pytest.mark.parametrize("indicator", ["left", "right", "hazard"])
+def test_a_blinking_indicator_is_on_the_label_and_none_is_not(indicator):
+    f = grey_frame()
+    tr = Tracks((Track(3, (100, 150, 200, 250), 0, "car", 0.9, 10, 10, 0, True),), 1.0)
+    none = draw_overlay(f, None, tr, {3: SimpleNamespace(speed_kmh=42.0, indicator="none")})
+    bare = draw_overlay(f, None, tr, {3: SimpleNamespace(speed_kmh=42.0)})
+    ind = draw_overlay(f, None, tr, {3: SimpleNamespace(speed_kmh=42.0, indicator=indicator)})
+    rows = slice(128, 149)
+    assert np.array_equal(none, bare)
+    assert _label_width(ind, f.image, rows) > _label_width(none, f.image, rows) + 40
+
+
 def test_no_signal_on_a_dropped_camera():
     f = grey_frame(ok=(True, False, True))
     out = draw_overlay(f)

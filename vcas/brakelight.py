@@ -62,7 +62,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from vcas.types import Detections
+from vcas.types import INDICATORS, Detections
 
 __all__ = [
     "INDICATORS",
@@ -228,7 +228,6 @@ class BrakeLightState:
             raise ValueError(f"score must lie in [0, 1], got {self.score!r}")
 
 
-INDICATORS = ("none", "left", "right", "hazard")
 _UNKNOWN = BrakeLightState("unknown", 0.0)
 _KERNEL5 = np.ones((5, 5), np.uint8)
 

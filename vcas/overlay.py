@@ -31,6 +31,8 @@ _FONT = cv2.FONT_HERSHEY_SIMPLEX
 _ROLE_COLOURS = {"vehicle": (255, 170, 0), "pedestrian": (0, 215, 255),
                  "brake_on": (0, 0, 255), "brake_off": (160, 160, 160)}
 _RED, _AMBER, _WHITE, _BLACK = (0, 0, 230), (0, 160, 255), (255, 255, 255), (0, 0, 0)
+#: a track's blinking indicator (TrackInfo.indicator) on its label
+_INDICATOR_LABELS = {"left": "<< INDICATOR", "right": "INDICATOR >>", "hazard": "HAZARD"}
 
 
 def _track_colour(track_id: int) -> tuple[int, int, int]:
@@ -139,10 +141,9 @@ def draw_overlay(frame: StitchedFrame, detections: Detections | None = None,
                         parts.append(s)
                 if getattr(ti, "brake_light", None) == "on":
                     parts.append("BRAKE LIGHT")
-                ind = getattr(ti, "indicator", "none")
-                if ind in ("left", "right", "hazard"):
-                    parts.append({"left": "<< INDICATOR", "right": "INDICATOR >>",
-                                  "hazard": "HAZARD"}[ind])
+                ind = _INDICATOR_LABELS.get(getattr(ti, "indicator", "none"))
+                if ind:
+                    parts.append(ind)
             _label(img, "  ".join(parts), x1, y1, colour, 0.42)
     chosen = (banner, _RED) if banner else banner_for(risk)
     if chosen:

@@ -7,7 +7,7 @@ import dataclasses
 import math
 from dataclasses import dataclass
 
-from vcas.types import DETECTION_ROLES
+from vcas.types import DETECTION_ROLES, INDICATORS
 
 __all__ = ["RiskConfig", "TrackInfo"]
 
@@ -214,8 +214,9 @@ class TrackInfo:
             raise ValueError(f"brake_light must be on/off/unknown, got {self.brake_light!r}")
         if not (math.isfinite(self.brake_light_score) and 0 <= self.brake_light_score <= 1):
             raise ValueError("brake_light_score must lie in [0, 1]")
-        if self.indicator not in ("none", "left", "right", "hazard"):
-            raise ValueError(f"indicator must be none/left/right/hazard, got {self.indicator!r}")
+        if self.indicator not in INDICATORS:
+            raise ValueError(f"indicator must be one of {', '.join(INDICATORS)}, got "
+                             f"{self.indicator!r}")
         if not (math.isfinite(self.corridor_overlap) and 0 <= self.corridor_overlap <= 1):
             raise ValueError("corridor_overlap must lie in [0, 1]")
         if self.time_since_update < 0:

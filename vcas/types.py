@@ -26,6 +26,7 @@ __all__ = [
     "CameraTile",
     "DETECTION_ROLES",
     "Detections",
+    "INDICATORS",
     "RiskAssessment",
     "RiskReason",
     "StitchedFrame",
@@ -138,6 +139,10 @@ def _read_only_view(arr: np.ndarray) -> np.ndarray:
 #: the map kept by ``keep_other_classes``) and "" (not stated: whoever builds the Detections did
 #: not say; the back end then takes the role from the class name)
 DETECTION_ROLES = ("vehicle", "pedestrian", "brake_on", "brake_off", "other", "")
+
+#: a track's blinking turn indicator (vcas.brakelight): ``BrakeLightState.indicator``,
+#: ``TrackInfo.indicator``
+INDICATORS = ("none", "left", "right", "hazard")
 
 
 @dataclass(frozen=True, slots=True)

@@ -62,6 +62,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from vcas.lamp_scale import pair_separation_px
 from vcas.types import INDICATORS, Detections
 
 __all__ = [
@@ -615,8 +616,6 @@ class BrakeLightAnalyzer:
             crop = image[ya:yb, xa:xb]
             out[tid], obs = self.observe_crop(tid, crop, night, timestamp_s)
             if cfg.lamp_rate == "always" or (night and cfg.lamp_rate == "night"):
-                from vcas.lamp_scale import pair_separation_px
-
                 shrink = max(1, int(round(crop.shape[1] / cfg.analysis_width_px)))
                 self.separations[tid] = None if obs.pair is None else pair_separation_px(
                     image, (xa, ya), obs.pair, shrink)

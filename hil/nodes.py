@@ -204,6 +204,14 @@ class Camera(_Node):
             truths = self.sensor.truth(ego, tgt)
             if self.renderer is not None:
                 images = self.renderer.render(ego, tgt)
+                if self.kind == "render":
+                    # a live camera's frames are never bit-identical (sensor noise), the
+                    # renderer's are wherever the view is still (a side camera's road and
+                    # sky): the lowest bit of one corner pixel follows the frame index, so
+                    # ingest's FreezeDetector tells a fresh frame from a frozen one as on a
+                    # real camera (the camera sensor adds its own noise)
+                    for img in images:
+                        img[0, 0, 0] = (img[0, 0, 0] & 0xFE) | (self.index & 1)
             else:
                 # objects mode has no pixels: a per-camera content tag stands in for the image,
                 # new for every fresh frame and repeated by a frozen camera, so ingest's own

@@ -300,3 +300,25 @@ def test_cli_tiny_image_and_negative_box(tmp_path, capsys):
     rear = _write(tmp_path, np.full((80, 120, 3), 60, np.uint8))
     assert main(["brakelight", str(rear), "--box=-10,-10,100,70", "--json"]) == 0  # clipped
     assert json.loads(capsys.readouterr().out)["state"] in ("on", "off")
+
+
+def test_a_lost_cameras_blank_tile_does_not_make_the_day_night():
+    # three 640x360 tiles: a daylit centre camera (V 160) and two lost ones, blanked black
+    frame = np.zeros((360, 1920, 3), np.uint8)
+    frame[:, 640:1280] = (120, 140, 160)
+    box = np.array([[900.0, 150.0, 1000.0, 230.0]])
+    tiles = [(i * 640, 0, 640, 360) for i in range(3)]
+    lost = BrakeLightAnalyzer(BrakeLightConfig(night_check_frames=1))  # checks every frame
+    lost.update([1], box, [1], frame, tile_ok={0: False, 1: True, 2: False}, tiles=tiles)
+    assert not lost.night
+    # counted whole the frame is mostly black: night (what a lost camera did before)
+    whole = BrakeLightAnalyzer()
+    whole.update([1], box, [1], frame)
+    assert whole.night
+    # no camera ok: the last decision holds (all ok and all black: night)
+    lost.update([1], box, [1], np.zeros_like(frame), tile_ok={0: False, 1: False, 2: False},
+                tiles=tiles)
+    assert not lost.night
+    lost.update([1], box, [1], np.zeros_like(frame), tile_ok={0: True, 1: True, 2: True},
+                tiles=tiles)
+    assert lost.night

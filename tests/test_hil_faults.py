@@ -3,6 +3,8 @@ documented safe reaction, checked on the recorded trace. After every run the tra
 exactly the frames every sender put on the bus."""
 from __future__ import annotations
 
+from dataclasses import replace
+
 import can
 import pytest
 from cantools.autosar import compute_profile2_crc
@@ -540,3 +542,16 @@ def test_detector_dropout_starts_no_brake_and_braking_follows_after(tmp_path, db
              if s == "STALE" and t > 0.2]
     assert stale == []  # perception kept delivering fresh (empty) assessments
     assert rep["brake_request_frames"] > 0
+
+
+@pytest.mark.parametrize("night", [False, True])
+def test_rendered_cameras_are_healthy_until_they_freeze(tmp_path, db, night):
+    # a rendered side camera sees a still road and sky; a live camera's frames still differ
+    # (noise): no camera may be reported lost in a fault-free render run, day or night
+    scn = replace(get_scenario("fa-lead-cut-out"), duration_s=2.0, night=night)
+    rep = _run(tmp_path / "ok", [], scn=scn, sensor="render")
+    assert rep["heartbeat_cameras_not_ok"] == 0
+    assert set(rep["heartbeat_fault_codes_seen"]) == {"NONE"}
+    frozen = _run(tmp_path / "frozen", ["camera-freeze:0.8"], scn=scn, sensor="render")
+    assert frozen["heartbeat_cameras_not_ok"] > 0
+    assert "CAMERA_LOST" in frozen["heartbeat_fault_codes_seen"]

@@ -376,7 +376,7 @@ class PerceptionBackend:
         lights = self.brakelights.update(ids[order].tolist(), xyxy[order], cams[order],
                                          frame.image if isinstance(frame, StitchedFrame) else None,
                                          lamps, tile_ok, n_priority=int(in_corr[vidx].sum()),
-                                         timestamp_s=t)
+                                         timestamp_s=t, tiles=tiles)
         lamp_rates = self._lamp_rates(ids[vidx].tolist(), t) if self.brakelights.separations \
             else {}
         t3 = time.perf_counter()

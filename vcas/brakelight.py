@@ -250,6 +250,16 @@ def scene_value(image: np.ndarray, step: int | None = None) -> float:
     return float(v.mean())
 
 
+def _scene_value_ok(image: np.ndarray, tiles, tile_ok) -> float | None:
+    """:func:`scene_value` of the whole image, or with ``tiles`` and some camera not ok the mean
+    over the tiles of the cameras that are (None when none is)."""
+    if tiles is None or tile_ok is None or all(tile_ok.get(i, True) for i in range(len(tiles))):
+        return scene_value(image)
+    vals = [scene_value(image[y:y + h, x:x + w]) for i, (x, y, w, h) in enumerate(tiles)
+            if tile_ok.get(i, True) and w > 0 and h > 0]
+    return sum(vals) / len(vals) if vals else None
+
+
 def _lin(v: float, lo: float, hi: float) -> float:
     return float(min(1.0, max(0.0, (v - lo) / (hi - lo))))
 
@@ -558,14 +568,18 @@ class BrakeLightAnalyzer:
     def update(self, track_ids: Sequence[int], xyxy: np.ndarray, camera_ids: Sequence[int],
                image: np.ndarray | None = None, lamps: Detections | None = None,
                tile_ok: Mapping[int, bool] | None = None, n_priority: int | None = None,
-               timestamp_s: float | None = None) -> dict[int, BrakeLightState]:
+               timestamp_s: float | None = None,
+               tiles: Sequence[tuple[int, int, int, int]] | None = None
+               ) -> dict[int, BrakeLightState]:
         """One frame. ``track_ids`` / ``xyxy`` (frame pixels) / ``camera_ids`` in priority order;
         ``image`` the stitched frame (for the classical route), ``lamps`` brake_on/off boxes.
         The crop budget goes to the tracks in order; with ``n_priority`` given, the first
         ``n_priority`` tracks come first every frame and the budget left over rotates over the
         others from frame to frame (so every track is looked at now and then).
         With ``timestamp_s`` (the frame's) the amber lamps seen in each crop analysed feed the
-        track's turn-indicator detection (:func:`blinking`).
+        track's turn-indicator detection (:func:`blinking`). ``tiles`` (``(x_off, y_off, w, h)``
+        per camera id) lets the day / night check leave out the tiles ``tile_ok`` says are not
+        ok.
         Returns the state of every track passed (tracks not analysed keep their last state)."""
         cfg = self.config
         ids = [int(t) for t in track_ids]
@@ -584,9 +598,13 @@ class BrakeLightAnalyzer:
         if cfg.source == "detector" or image is None:
             return out
         # day or night: the scene brightness, refreshed every night_check_frames frames (it
-        # changes over seconds, and sampling a whole frame costs more than a crop analysis)
+        # changes over seconds, and sampling a whole frame costs more than a crop analysis);
+        # with ``tiles`` only the tiles of cameras that are ok (a lost camera's blank tile is
+        # no night), none ok: the last decision holds
         if self._frames_since_scene >= cfg.night_check_frames or self._night is None:
-            self._night = scene_value(image) < cfg.night_scene_value_u8
+            v = _scene_value_ok(image, tiles, tile_ok)
+            if v is not None:
+                self._night = v < cfg.night_scene_value_u8
             self._frames_since_scene = 0
         self._frames_since_scene += 1
         night = self._night

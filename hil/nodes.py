@@ -168,7 +168,8 @@ class Camera(_Node):
             from hil.oracle import OracleDetector
             from hil.render import RenderConfig, SceneRenderer
 
-            self.renderer = SceneRenderer(rig, RenderConfig(night=night))
+            red = bool(world is not None and world.scenario.red_indicators)
+            self.renderer = SceneRenderer(rig, RenderConfig(night=night, red_indicators=red))
             self.oracle = OracleDetector(self.sensor)
         self.detector = None
         if kind == "camera":  # photo-real frames read by a real detector (hil.camera)

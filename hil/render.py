@@ -14,7 +14,10 @@ What is drawn, per camera tile (painter's order, far to near):
     rear face a window, bumper, number plate, tyres, two tail lamps and a centre high-mounted
     stop lamp (CHMSL). The lamps are dim red when off and bright red with a glow when the target
     brakes (``TargetState.brake_lamps``); a lit turn indicator (``TargetState.indicator``, it
-    blinks before and during a lane change) is amber, below the tail lamp of its side.
+    blinks before and during a lane change) is amber, below the tail lamp of its side. With
+    ``red_indicators`` (``Scenario.red_indicators``, as on many US cars) there is no amber lamp:
+    the tail lamp of the indicated side (``TargetState.indicating``) flashes as a lit brake lamp
+    and takes no part in braking while it blinks; the other lamp and the CHMSL still brake.
 
 At night (``RenderConfig.night``, from ``Scenario.night``) the same scene is dark and lit by the
 ego's low beams: the road, its markings and the target's body are the day colours scaled by the
@@ -83,6 +86,7 @@ class RenderConfig:
     night_chmsl_off_bgr: tuple[int, int, int] = (12, 12, 30)
     indicator_bgr: tuple[int, int, int] = (0, 160, 255)  # a lit turn indicator: amber
     night_indicator_bgr: tuple[int, int, int] = (70, 200, 255)
+    red_indicators: bool = False  # the indicator is the tail lamp of its side (see above)
     glare: bool = True  # the oncoming car's headlights
     glare_bgr: tuple[int, int, int] = (235, 245, 255)
 
@@ -266,7 +270,7 @@ class SceneRenderer:
         return img
 
     def _target(self, img, cam: CameraCalibration, ci: int, xr: float, yc: float,
-                lamps_on: bool, indicator: str = "") -> None:
+                lamps_on: bool, indicator: str = "", indicating: str = "") -> None:
         cfg, b = self.config, self.body
         xf = xr + b.length_m
         yl, yr = yc + b.width_m / 2, yc - b.width_m / 2
@@ -298,6 +302,11 @@ class SceneRenderer:
             self._fill(img, ci, rear(y0 - 0.05, y0 - 0.3, 0.0, 0.32), paint((25, 25, 25)))
         tails = [rear(yl - 0.04, yl - 0.36, 0.74, 0.94), rear(yr + 0.36, yr + 0.04, 0.74, 0.94)]
         chmsl = rear(yc + 0.22, yc - 0.22, h - 0.07, h - 0.02)
+        if cfg.red_indicators and indicating:  # the tail lamp of that side is the indicator
+            bright = [bool(indicator == "left") if indicating == "left" else lamps_on,
+                      bool(indicator == "right") if indicating == "right" else lamps_on]
+            self._red_lamps(img, ci, tails, chmsl, bright, lamps_on)
+            return
         if indicator:  # the lit turn indicator, below the tail lamp of its side
             y0 = yl - 0.04 if indicator == "left" else yr + 0.30
             self._glow(img, ci, [rear(y0, y0 - 0.26, 0.56, 0.68)],
@@ -316,6 +325,25 @@ class SceneRenderer:
                 self._fill(img, ci, p, cfg.lamp_off_bgr)
             return
         self._glow(img, ci, lamps, cfg.lamp_on_bgr, cfg.lamp_glow)
+
+    def _red_lamps(self, img, ci: int, tails, chmsl, bright: list, brakes: bool) -> None:
+        """Each tail lamp lit as a brake lamp or not (``bright``, left and right), the CHMSL by
+        ``brakes``: as :meth:`_target` draws them, lamp by lamp."""
+        cfg = self.config
+        lit = [p for p, b in zip(tails, bright) if b] + ([chmsl] if brakes else [])
+        dim = [p for p, b in zip(tails, bright) if not b]
+        if cfg.night:
+            if not brakes:
+                self._fill(img, ci, chmsl, cfg.night_chmsl_off_bgr)
+            if dim:
+                self._glow(img, ci, dim, cfg.tail_lamp_bgr, cfg.tail_lamp_glow)
+            if lit:
+                self._glow(img, ci, lit, cfg.night_lamp_on_bgr, cfg.night_lamp_glow)
+            return
+        for p in dim + ([] if brakes else [chmsl]):
+            self._fill(img, ci, p, cfg.lamp_off_bgr)
+        if lit:
+            self._glow(img, ci, lit, cfg.lamp_on_bgr, cfg.lamp_glow)
 
     def _glow(self, img, ci: int, lamps_m, color, glow: float) -> None:
         """Lit lamps: a blurred halo of weight ``glow`` under the crisp lamps, limited to the
@@ -365,7 +393,8 @@ class SceneRenderer:
             if xg is not None and xg >= xr:  # painter's order: the farther first
                 self._glare(img, ci, xg)
             if xr < self.config.draw_distance_m:
-                self._target(img, cam, ci, xr, tgt.y_m, tgt.brake_lamps, tgt.indicator)
+                self._target(img, cam, ci, xr, tgt.y_m, tgt.brake_lamps, tgt.indicator,
+                             tgt.indicating)
             if xg is not None and xg < xr:
                 self._glare(img, ci, xg)
             images.append(img)

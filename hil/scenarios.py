@@ -97,6 +97,10 @@ class Scenario:
     # car's headlights as glare) and every sensor's detector model adds its night box noise
     # and dropouts (hil.sensors.SensorConfig.night_*)
     night: bool = False
+    # the target's turn indicators are red and share its tail lamps (as on many US cars): the
+    # lamp of the indicated side flashes at brake-lamp brightness instead of an amber lamp
+    # below it (render sensor; True matters only in runs with a lane change)
+    red_indicators: bool = False
 
     def __post_init__(self) -> None:
         def finite(k):
@@ -192,8 +196,9 @@ def motion_signature(s: "Scenario") -> tuple:
     final gap; tests/test_hil_overlap.py runs the pair). The signature: relative speed, start
     gap, the target's speed profile (acceleration, when, by how much), its lateral geometry
     (overlap, lane offset, lane change), the driver's pedal, the run's kind,
-    (false-activation cases, where it is a hard stop) its length, and day or night (another
-    image, another detector model).
+    (false-activation cases, where it is a hard stop) its length, day or night (another
+    image, another detector model) and the colour of the target's indicators where it changes
+    lanes (another image).
     """
     final = _target_final_kmh(s)
     r6 = lambda x: round(x, 6)  # noqa: E731 - the same number typed two ways
@@ -203,7 +208,8 @@ def motion_signature(s: "Scenario") -> tuple:
             r6(s.target_accel_mps2), r6(s.target_accel_at_s) if s.target_accel_mps2 else 0.0,
             r6(final - s.target_speed_kmh) if math.isfinite(final) else math.inf,
             r6(s.target_start_y_m), lane, r6(s.accel_pedal_pct),
-            None if s.expect_brake else r6(s.duration_s), s.expect_brake, s.night)
+            None if s.expect_brake else r6(s.duration_s), s.expect_brake, s.night,
+            s.red_indicators and lane is not None)
 
 
 def distinct_groups(scenarios: typing.Iterable["Scenario"]) -> list[list["Scenario"]]:

@@ -77,6 +77,9 @@ class TargetState:
     # lit half of each 1 / INDICATOR_HZ period, from INDICATOR_LEAD_S before a lane change
     # until it ends)
     indicator: str = ""
+    # the side whose indicator blinks (lit or not at this instant), "" when none does: red
+    # indicators (Scenario.red_indicators) share the tail lamp, which then flashes on that side
+    indicating: str = ""
 
 
 @dataclass(slots=True)
@@ -156,9 +159,10 @@ class TargetScript:
         if self.lc_at >= 0:
             y += self.lc_m * _smooth_step((t_s - self.lc_at) / self.lc_dur)
             since = t_s - (self.lc_at - INDICATOR_LEAD_S)
-            if (0.0 <= since <= INDICATOR_LEAD_S + self.lc_dur
-                    and (since * INDICATOR_HZ) % 1.0 < 0.5):
-                return TargetState(t_s, x, y, v, acc, lamps, "left" if self.lc_m > 0 else "right")
+            if 0.0 <= since <= INDICATOR_LEAD_S + self.lc_dur:
+                side = "left" if self.lc_m > 0 else "right"
+                lit = side if (since * INDICATOR_HZ) % 1.0 < 0.5 else ""
+                return TargetState(t_s, x, y, v, acc, lamps, lit, side)
         return TargetState(t_s, x, y, v, acc, lamps)
 
 

@@ -76,6 +76,7 @@ __all__ = [
     "match_lamp_boxes",
     "observation_score",
     "scene_value",
+    "steady_side",
 ]
 
 
@@ -129,6 +130,11 @@ class BrakeLightConfig:
     indicator_min_flashes: int = 2
     indicator_min_phase_s: float = 0.12
     indicator_max_phase_s: float = 0.8
+    # red indicators (the tail lamp flashes, as on many US cars): a pair whose two lamps differ
+    # in brightness V by at least this is one lamp lit alone. Without a lit CHMSL the brighter
+    # one is an indicator (and the pair reads as the dimmer lamp); with a lit CHMSL the car
+    # brakes and the dimmer one is an indicator between flashes (the pair reads as the brighter)
+    red_indicator_min_dv_u8: int = 50
     # the closing rate from the growth of the tail-lamp pair's separation (vcas.lamp_scale),
     # fused into the track's rate where the pair is seen: "night" (default), "always", "off"
     lamp_rate: str = "night"
@@ -190,6 +196,8 @@ class BrakeLightConfig:
                              "indicator_max_phase_s")
         if not isinstance(self.indicator_min_flashes, int) or self.indicator_min_flashes < 1:
             raise ValueError("indicator_min_flashes must be an integer >= 1")
+        if self.red_indicator_min_dv_u8 < 1:
+            raise ValueError("red_indicator_min_dv_u8 must be >= 1")
         if not self.indicator_window_s > self.indicator_min_phase_s:
             raise ValueError("indicator_window_s must exceed indicator_min_phase_s")
 
@@ -210,6 +218,17 @@ class RearLampObservation:
     # without a pair), as fractions of the crop's area
     amber_left_frac: float = 0.0
     amber_right_frac: float = 0.0
+    # the pair's lamps one by one (left, right as seen: the car's left and right): V (about
+    # the 75th percentile) and energy (as ``energy``), 0 without a pair; ``other_energy`` that
+    # of the lamp pixels outside the pair
+    pair_left_value_u8: float = 0.0
+    pair_right_value_u8: float = 0.0
+    pair_left_energy: float = 0.0
+    pair_right_energy: float = 0.0
+    other_energy: float = 0.0
+    # the side whose red lamp looks like a lit indicator in this crop alone ("left", "right",
+    # "" when the pair is even or there is none; see BrakeLightConfig.red_indicator_min_dv_u8)
+    red_side: str = ""
 
 
 @dataclass(frozen=True, slots=True)
@@ -262,6 +281,34 @@ def _scene_value_ok(image: np.ndarray, tiles, tile_ok) -> float | None:
 
 def _lin(v: float, lo: float, hi: float) -> float:
     return float(min(1.0, max(0.0, (v - lo) / (hi - lo))))
+
+
+def _static_score(pair_v: float | None, chmsl_v: float | None, night: bool,
+                  cfg: BrakeLightConfig) -> float:
+    """Step 5 without history: the pair's and the CHMSL's cues (None: not seen)."""
+    lo, hi = cfg.unlit_value_u8, cfg.lit_value_u8
+    w_pair = cfg.weight_pair_night if night else cfg.weight_pair_day
+    pair_cue = _lin(pair_v, lo, hi) if pair_v is not None else 0.0
+    chmsl_cue = _lin(chmsl_v, lo, hi) if chmsl_v is not None else 0.0
+    wsum = w_pair + cfg.weight_chmsl
+    score = (w_pair * pair_cue + cfg.weight_chmsl * chmsl_cue) / wsum if wsum > 0 else 0.0
+    return float(min(1.0, max(0.0, score)))
+
+
+def steady_side(obs: RearLampObservation, blinking_side: str,
+                config: BrakeLightConfig = BrakeLightConfig()) -> RearLampObservation:
+    """``obs`` as if its pair were twice the lamp that does not blink: what the brake lamps say
+    while a red indicator flashes on ``blinking_side`` ("left" / "right"); its score and energy
+    (for the rise against the baseline) from that lamp. Unchanged without a pair or for another
+    side; the same whether or not ``obs`` was already made so for a side."""
+    if obs.pair is None or blinking_side not in ("left", "right"):
+        return obs
+    keep_v, keep_e = ((obs.pair_right_value_u8, obs.pair_right_energy) if blinking_side == "left"
+                      else (obs.pair_left_value_u8, obs.pair_left_energy))
+    return dataclasses.replace(
+        obs, pair_value_u8=keep_v, energy=obs.other_energy + 2.0 * keep_e,
+        score=_static_score(keep_v, obs.chmsl_value_u8 if obs.chmsl else None, obs.night,
+                            config))
 
 
 def analyze_rear(crop_bgr: np.ndarray, config: BrakeLightConfig = BrakeLightConfig(),
@@ -390,19 +437,33 @@ def analyze_rear(crop_bgr: np.ndarray, config: BrakeLightConfig = BrakeLightConf
         k = max(cands, key=lambda k: p75[k] * area[k])
         chmsl, chmsl_v = box(k), float(p75[k])
 
+    # 4b. one lamp of the pair lit alone: a red indicator (a brake lamp lights both). Without a
+    # lit CHMSL the brighter lamp flashes and the pair is what the dimmer one says; with it the
+    # car brakes and the dimmer lamp is an indicator between two flashes
+    vl = vr = el = er = 0.0
+    red_side = ""
+    if best is not None:
+        i, j = best  # i left of j (order_x)
+        vl, vr = float(p75[i]), float(p75[j])
+        el, er = float(v_sum[i] / 255.0 / (W * H)), float(v_sum[j] / 255.0 / (W * H))
+        if abs(vl - vr) >= cfg.red_indicator_min_dv_u8:
+            braking = chmsl is not None and _lin(chmsl_v, cfg.unlit_value_u8,
+                                                 cfg.lit_value_u8) >= 0.5
+            left_bright = vl > vr
+            red_side = "left" if left_bright != braking else "right"
+
     # 5. score without history
-    lo, hi = cfg.unlit_value_u8, cfg.lit_value_u8
-    w_pair = cfg.weight_pair_night if night else cfg.weight_pair_day
-    pair_cue = _lin(pair_v, lo, hi) if best is not None else 0.0
-    chmsl_cue = _lin(chmsl_v, lo, hi) if chmsl is not None else 0.0
-    wsum = w_pair + cfg.weight_chmsl
-    score = (w_pair * pair_cue + cfg.weight_chmsl * chmsl_cue) / wsum if wsum > 0 else 0.0
     amber_l, amber_r = sides(axis)
-    return RearLampObservation(
-        score=float(min(1.0, max(0.0, score))), energy=energy, night=bool(night),
+    obs = RearLampObservation(
+        score=_static_score(pair_v if best is not None else None,
+                            chmsl_v if chmsl is not None else None, bool(night), cfg),
+        energy=energy, night=bool(night),
         pair=(box(best[0]), box(best[1])) if best else None, chmsl=chmsl,
         pair_value_u8=pair_v, chmsl_value_u8=chmsl_v, n_blobs=len(blobs),
-        amber_left_frac=amber_l, amber_right_frac=amber_r)
+        amber_left_frac=amber_l, amber_right_frac=amber_r, pair_left_value_u8=vl,
+        pair_right_value_u8=vr, pair_left_energy=el, pair_right_energy=er,
+        other_energy=max(energy - el - er, 0.0), red_side=red_side)
+    return steady_side(obs, red_side, cfg) if red_side else obs
 
 
 def observation_score(obs: RearLampObservation, baseline_energy: float | None,
@@ -482,7 +543,7 @@ def blinking(samples: Iterable[tuple[float, bool]], now_s: float,
 
 class _TrackLamp:
     __slots__ = ("state", "score", "streak", "baseline", "source", "public", "amber",
-                 "amber_seen_s", "indicator")
+                 "amber_seen_s", "indicator", "red", "red_change_s", "red_blink")
 
     def __init__(self) -> None:
         self.state = "unknown"
@@ -494,6 +555,10 @@ class _TrackLamp:
         self.amber: deque = deque(maxlen=256)  # (t_s, left lit, right lit), the classical route
         self.amber_seen_s: float | None = None  # the last analysis that saw amber lit
         self.indicator = "none"
+        # the pair's lamps one by one, lit as brake lamps or not: (t_s, left lit, right lit)
+        self.red: deque = deque(maxlen=256)
+        self.red_change_s: float | None = None  # the last analysis in which one of them changed
+        self.red_blink = ""  # "left" | "right" | "both" | "": the red lamps that blink now
 
 
 class BrakeLightAnalyzer:
@@ -558,11 +623,20 @@ class BrakeLightAnalyzer:
                      ) -> tuple[BrakeLightState, RearLampObservation]:
         """One crop of the track: its score into the debounce; with ``timestamp_s`` its amber
         lamps into the indicator detection too."""
-        obs = analyze_rear(crop_bgr, self.config, night)
+        cfg = self.config
+        obs = analyze_rear(crop_bgr, cfg, night)
         if timestamp_s is not None:
             self._indicate(track_id, timestamp_s, obs)
         s = self._tracks.get(int(track_id))
-        score = observation_score(obs, s.baseline if s else None, self.config)
+        blink = s.red_blink if s else ""
+        if blink == "both":  # red hazard lights: the pair says nothing, the CHMSL alone decides
+            v = obs.chmsl_value_u8 if obs.chmsl else None
+            obs = dataclasses.replace(obs, pair_value_u8=v or 0.0,
+                                      score=_static_score(v, v, obs.night, cfg))
+            return self.observe(track_id, obs.score, "classical"), obs
+        if blink:  # a red indicator: the brake lamps are the other lamp (and the CHMSL)
+            obs = steady_side(obs, blink, cfg)
+        score = observation_score(obs, s.baseline if s else None, cfg)
         return self.observe(track_id, score, "classical", obs.energy), obs
 
     def update(self, track_ids: Sequence[int], xyxy: np.ndarray, camera_ids: Sequence[int],
@@ -653,13 +727,38 @@ class BrakeLightAnalyzer:
             s.amber_seen_s = float(t_s)
         while s.amber and t_s - s.amber[0][0] > cfg.indicator_window_s + 1e-9:
             s.amber.popleft()
+        self._red_lamps(s, t_s, obs)
         if s.amber_seen_s is None or t_s - s.amber_seen_s > cfg.indicator_window_s:
-            s.indicator = "none"  # no amber in the window (the common case): nothing blinks
-            return
-        left = blinking(((t, lf) for t, lf, _ in s.amber), t_s, cfg)
-        right = blinking(((t, rt) for t, _, rt in s.amber), t_s, cfg)
+            left = right = False  # no amber in the window (the common case): nothing blinks
+        else:
+            left = blinking(((t, lf) for t, lf, _ in s.amber), t_s, cfg)
+            right = blinking(((t, rt) for t, _, rt in s.amber), t_s, cfg)
+        left = left or s.red_blink in ("left", "both")
+        right = right or s.red_blink in ("right", "both")
         s.indicator = "hazard" if left and right else "left" if left else \
             "right" if right else "none"
+
+    def _red_lamps(self, s: _TrackLamp, t_s: float, obs: RearLampObservation) -> None:
+        """Red indicators: each lamp of the pair lit as a brake lamp or not, over time; a lamp
+        that blinks (:func:`blinking`) while the other does not is an indicator, both blinking
+        together hazard lights (``s.red_blink``). A brake lamp lights both and stays lit."""
+        cfg = self.config
+        if obs.pair is not None:
+            lo, hi = cfg.unlit_value_u8, cfg.lit_value_u8
+            lit = (_lin(obs.pair_left_value_u8, lo, hi) >= 0.5,
+                   _lin(obs.pair_right_value_u8, lo, hi) >= 0.5)
+            if s.red and s.red[-1][1:] != lit:
+                s.red_change_s = float(t_s)
+            s.red.append((float(t_s), *lit))
+        while s.red and t_s - s.red[0][0] > cfg.indicator_window_s + 1e-9:
+            s.red.popleft()
+        if s.red_change_s is None or t_s - s.red_change_s > cfg.indicator_window_s:
+            s.red_blink = ""  # the lamps have not changed in the window: nothing blinks
+            return
+        left = blinking(((t, lf) for t, lf, _ in s.red), t_s, cfg)
+        right = blinking(((t, rt) for t, _, rt in s.red), t_s, cfg)
+        s.red_blink = "both" if left and right else "left" if left else \
+            "right" if right else ""
 
     def classify_image(self, image: np.ndarray, box: Sequence[float] | None = None
                        ) -> tuple[BrakeLightState, RearLampObservation]:

@@ -76,11 +76,19 @@ class CameraConfig:
     shadow: float = 0.45  # darkening of the road right under the car (0..1)
     lamp_gain: float = 1.7  # lit lamps: brightness factor of the red channel
     lamp_glow: float = 0.6  # lit lamps: strength of the halo
+    # at night (Scenario.night): the sensor's noise then (a camera turns its gain up), and the
+    # lamps' colours (self-luminous: the same at any range): tail lamps lit in every frame,
+    # brake lamps over-exposed, as the render sensor draws them (hil.render.RenderConfig)
+    night_noise_sigma: float = 4.0
+    night_tail_bgr: tuple[int, int, int] = (30, 30, 170)
+    night_brake_bgr: tuple[int, int, int] = (150, 150, 255)
+    night_tail_glow: float = 0.35
+    night_brake_glow: float = 0.85
 
     def __post_init__(self) -> None:
         if self.background not in ("dashcam", "render"):
             raise ValueError("background must be 'dashcam' or 'render'")
-        for k in ("feather_px", "blur_sigma_px", "noise_sigma", "lamp_glow"):
+        for k in ("feather_px", "blur_sigma_px", "noise_sigma", "lamp_glow", "night_noise_sigma"):
             v = getattr(self, k)
             if not (math.isfinite(v) and 0 <= v <= 20):
                 raise ValueError(f"{k} must lie in 0..20")
@@ -94,6 +102,13 @@ class CameraConfig:
             raise ValueError("role_nms_iou must lie in 0..1")
         if self.sprite < -1:
             raise ValueError("sprite must be -1 or an index")
+        for k in ("night_tail_bgr", "night_brake_bgr"):
+            v = getattr(self, k)
+            if len(v) != 3 or not all(isinstance(c, int) and 0 <= c <= 255 for c in v):
+                raise ValueError(f"{k} must be three integers 0..255 (B, G, R)")
+        for k in ("night_tail_glow", "night_brake_glow"):
+            if not 0 <= getattr(self, k) <= 1:
+                raise ValueError(f"{k} must lie in 0..1")
 
     def shared(self) -> Path:
         return Path(self.shared_dir) if self.shared_dir else DEFAULT_SHARED
@@ -198,10 +213,12 @@ class CameraSensor:
     """World state -> one photo-real BGR image per rig camera (see the module docstring)."""
 
     def __init__(self, rig: RigCalibration, config: CameraConfig = CameraConfig(),
-                 sensor: SensorConfig = SensorConfig(), body: Body = TARGET_BODY) -> None:
-        from hil.render import SceneRenderer
+                 sensor: SensorConfig = SensorConfig(), body: Body = TARGET_BODY,
+                 night: bool = False) -> None:
+        from hil.render import RenderConfig, SceneRenderer
 
         self.rig, self.config, self.sensor, self.body = rig, config, sensor, body
+        self.night = bool(night)
         self.sprites, bg = load_sprites(config.shared_dir)
         k = config.sprite if config.sprite >= 0 else sensor.seed % len(self.sprites)
         if k >= len(self.sprites):
@@ -209,14 +226,15 @@ class CameraSensor:
                             f"{len(self.sprites)} annotated cars (0..{len(self.sprites) - 1})")
         self.sprite = self.sprites[k]
         self._bg = bg
-        self._render = SceneRenderer(rig, body=body)
+        self._render = SceneRenderer(rig, RenderConfig(night=self.night), body=body)
         self._axes = [camera_axes(c) for c in rig.cameras]
         self._static: dict[int, np.ndarray] = {}
         self.rng = np.random.default_rng(sensor.seed + 4242)
         self._noise = None
-        if config.noise_sigma > 0:
+        sigma = config.night_noise_sigma if self.night else config.noise_sigma
+        if sigma > 0:
             h, w = rig.cameras[0].height_px, rig.cameras[0].width_px
-            self._noise = [np.clip(self.rng.normal(0, config.noise_sigma, (h + 16, w + 16, 3)),
+            self._noise = [np.clip(self.rng.normal(0, sigma, (h + 16, w + 16, 3)),
                                    -127, 127).astype(np.int16) for _ in range(3)]
 
     # -- backgrounds -------------------------------------------------------------------------
@@ -237,8 +255,25 @@ class CameraSensor:
                 m = np.array([[s, 0, 0.5 * s + shx - 0.5], [0, s, 0.5 * s + shy - 0.5]])
             got = cv2.warpAffine(small, m, (cam.width_px, cam.height_px), flags=cv2.INTER_LINEAR,
                                  borderMode=cv2.BORDER_REPLICATE)
+            if self.night:
+                got = self._night_still(cam, got)
             self._static[ci] = got
         return got.copy()
+
+    def _night_still(self, cam, img: np.ndarray) -> np.ndarray:
+        """The day still as the ego's low beams light it: each row below the horizon times the
+        beam's light L(x) (``hil.render.SceneRenderer.illumination``) at the distance x of the
+        road it shows (flat road: x = h f / (v - v_horizon)), never below the render's night
+        ambient; above the horizon (sky, trees, buildings) the ambient alone."""
+        rc = self._render.config
+        v = np.arange(img.shape[0], dtype=np.float64) + 0.5
+        below = v - cam.horizon_v_px()
+        x = np.where(below > 0, cam.height_m * cam.focal_length_px / np.maximum(below, 1e-6),
+                     np.inf)
+        light = np.array([max(self._render.illumination(xi) if math.isfinite(xi) else 0.0,
+                              rc.night_ambient) for xi in x], np.float32)
+        return np.clip(img.astype(np.float32) * light[:, None, None] + 0.5, 0, 255) \
+            .astype(np.uint8)
 
     def background(self, ci: int, ego: EgoState) -> np.ndarray:
         cam = self.rig.cameras[ci]
@@ -286,8 +321,9 @@ class CameraSensor:
         wl = cv2.warpAffine(lamp, m, size, flags=cv2.INTER_LINEAR, borderValue=0)
         return (rx0, ry0, rx1, ry1), wb, wa, wl
 
-    def composite(self, img: np.ndarray, box, lamps_on: bool) -> None:
-        """Draw the sprite into ``img`` (in place) with its box mapped onto ``box``."""
+    def composite(self, img: np.ndarray, box, lamps_on: bool, light: float = 1.0) -> None:
+        """Draw the sprite into ``img`` (in place) with its box mapped onto ``box``; ``light``:
+        the share of daylight on the car (by night the low beams' at its range)."""
         got = self.warp(box, img.shape[:2])
         if got is None:
             return
@@ -301,9 +337,10 @@ class CameraSensor:
         band = roi[vb0:vb0 + max(2, int(0.1 * (v2 - v1))),
                    int(max(u1 - rx0, 0)):int(max(u2 - rx0, 1))]
         gain = 1.0
-        if band.size:
-            gain = float(np.clip(_luma(band).mean() / max(sp.road_luma, 1.0), 0.7, 1.3))
-        car = wb * gain
+        if band.size:  # (by night the band is lit as the car is: the ratio as by day)
+            gain = float(np.clip(_luma(band).mean() / max(light, 1e-3) / max(sp.road_luma, 1.0),
+                                 0.7, 1.3))
+        car = wb * (gain * light)
         if cfg.shadow > 0:  # a soft contact shadow: an ellipse under the bumper
             sh = np.zeros(size[::-1], np.float32)
             cxs, cys = (u1 + u2) / 2 - rx0, v2 - ry0
@@ -311,14 +348,19 @@ class CameraSensor:
             cv2.ellipse(sh, (int(cxs), int(cys)), axes, 0, 0, 360, 1.0, -1, cv2.LINE_AA)
             sh = cv2.GaussianBlur(sh, (0, 0), max(0.7, (v2 - v1) * 0.03))
             roi *= (1.0 - cfg.shadow * sh)[..., None]
-        if lamps_on:
+        glow = cfg.lamp_glow if lamps_on else 0.0
+        if self.night:  # self-luminous lamps: tail lamps lit all night, brake lamps brighter
+            col = np.array(cfg.night_brake_bgr if lamps_on else cfg.night_tail_bgr, np.float32)
+            car = car + (col - car) * wl[..., None]
+            glow = cfg.night_brake_glow if lamps_on else cfg.night_tail_glow
+        elif lamps_on:
             lit = np.clip(car * _LIT_BGR * cfg.lamp_gain + np.array([0, 0, 60], np.float32), 0,
                           255)
             car = car + (lit - car) * wl[..., None]
         out = roi + (car - roi) * wa[..., None]
-        if lamps_on and cfg.lamp_glow > 0:
+        if glow > 0:
             halo = cv2.GaussianBlur(wl, (0, 0), max(0.8, 0.04 * (u2 - u1)))
-            out += _GLOW_BGR * (cfg.lamp_glow * halo)[..., None]
+            out += _GLOW_BGR * (glow * halo)[..., None]
         img[ry0:ry1, rx0:rx1] = np.clip(out + 0.5, 0, 255).astype(np.uint8)  # rounded
 
     def _camera(self, img: np.ndarray) -> np.ndarray:
@@ -335,14 +377,23 @@ class CameraSensor:
     def render(self, ego: EgoState, tgt: TargetState | None) -> list[np.ndarray]:
         """One BGR image per camera (the rig's tile size)."""
         images = []
+        xr = tgt.x_m - ego.x_m if tgt is not None else math.inf
+        # by night the oncoming car's headlights (the render sensor's glare), in painter's order
+        xg = self._render.glare_x_m(ego.x_m) if self.night and self._render.config.glare \
+            else None
+        light = max(self._render.illumination(xr), self._render.config.night_ambient) \
+            if self.night and math.isfinite(xr) else 1.0
         for ci, cam in enumerate(self.rig.cameras):
             img = self.background(ci, ego)
-            if tgt is not None and cam.x_m < tgt.x_m - ego.x_m \
-                    and tgt.x_m - ego.x_m <= self.sensor.max_range_m:
+            if xg is not None and xg >= xr:
+                self._render._glare(img, ci, xg)
+            if tgt is not None and cam.x_m < xr and xr <= self.sensor.max_range_m:
                 box = self.rear_box(ci, ego, tgt)
                 if box is not None and box[2] > 0 and box[0] < cam.width_px \
                         and box[3] > 0 and box[1] < cam.height_px:
-                    self.composite(img, box, tgt.brake_lamps)
+                    self.composite(img, box, tgt.brake_lamps, light)
+            if xg is not None and xg < xr:
+                self._render._glare(img, ci, xg)
             images.append(self._camera(img))
         return images
 

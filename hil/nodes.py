@@ -175,7 +175,7 @@ class Camera(_Node):
         if kind == "camera":  # photo-real frames read by a real detector (hil.camera)
             from hil.camera import CameraConfig, CameraSensor
 
-            self.renderer = CameraSensor(rig, camera_cfg or CameraConfig(), cfg)
+            self.renderer = CameraSensor(rig, camera_cfg or CameraConfig(), cfg, night=night)
             self.detector = self.renderer.make_detector(detector_cfg)
         self.ranges: dict[int, float] = {}  # frame index -> target range (detection quality)
         self.detector_name = "oracle" if kind == "render" else \

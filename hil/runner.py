@@ -239,9 +239,6 @@ def _check(opts: RunOptions):
     if problem:
         raise UserError(f"--trace {problem}")
     if opts.sensor == "camera":
-        if opts.scenario.night:
-            raise UserError(f"{opts.scenario.name}: the camera sensor has no night scene (its "
-                            "targets are daylight photographs); use --sensor render or objects")
         problem = shared_problem(opts.bench.camera.shared_dir)
         if problem:
             raise UserError(problem)

@@ -251,3 +251,131 @@ def test_one_picture_of_a_photo_real_target_gives_its_lamp_state(sprite):
             assert state.state == ("on" if lit else "off"), (x, lit, state.score)
             if lit:
                 assert obs.pair is not None  # from the tail-lamp pair
+
+
+# -- night (issue 15, item 4) ---------------------------------------------------------------------
+def _luma_of(img):
+    return (0.114 * img[..., 0] + 0.587 * img[..., 1] + 0.299 * img[..., 2]).astype(float)
+
+
+@needs_pictures
+def test_the_night_scene_is_the_day_scene_in_the_low_beams_light():
+    day = CameraSensor(RIG, PLAIN, SCFG)
+    night = CameraSensor(RIG, PLAIN, SCFG, night=True)
+    ego = EgoState(0.0, 10.0)
+    d, n = _luma_of(day.render(ego, None)[1]), _luma_of(night.render(ego, None)[1])
+    cam = RIG.cameras[1]
+    hor = int(cam.horizon_v_px())
+    beam = night._render.illumination
+    ambient = night._render.config.night_ambient
+    # above the horizon only the ambient light; on the road each row as lit at its distance
+    assert n[: hor - 2].mean() == pytest.approx(ambient * d[: hor - 2].mean(), rel=0.15, abs=1.0)
+    for x in (8.0, 15.0, 30.0):
+        v = int(hor + cam.height_m * cam.focal_length_px / x)
+        want = max(beam(x), ambient) * d[v].mean()
+        assert n[v].mean() == pytest.approx(want, rel=0.1, abs=1.5), x
+    # beyond the beam's reach the road is as dark as the sky
+    v = int(hor + cam.height_m * cam.focal_length_px / 80.0)
+    assert n[v].mean() <= ambient * d[v].mean() + 1.5
+
+
+@needs_pictures
+@pytest.mark.parametrize("sprite", [0, 1, 2])
+def test_by_night_the_tail_lamps_glow_and_the_brake_lamps_glow_brighter(sprite):
+    cs = CameraSensor(RIG, replace_cfg(sprite=sprite), SCFG, night=True)
+    ego = EgoState(0.0, 10.0)
+    tgt = TargetState(0.0, 15.0, 0.0, 0.0, 0.0, False)
+    off = cs.render(ego, tgt)[1].astype(float)
+    on = cs.render(ego, TargetState(0.0, 15.0, 0.0, 0.0, 0.0, True))[1].astype(float)
+    (x0, y0, x1, y1), _, wa, wl = cs.warp(cs.rear_box(1, ego, tgt), off.shape[:2])
+    lamp = np.zeros(off.shape[:2], bool)
+    lamp[y0:y1, x0:x1] = wl > 0.7
+    body = np.zeros_like(lamp)
+    body[y0:y1, x0:x1] = (wa > 0.95) & (wl < 0.01)
+    # tail lamps lit without braking: red, far brighter than the body in the beams' light (a
+    # white car at 15 m gets a third of daylight)
+    assert off[lamp][:, 2].mean() > 120 and off[lamp][:, 2].mean() > off[body][:, 2].mean() + 80
+    assert off[body].mean() < 0.5 * CameraSensor(RIG, replace_cfg(sprite=sprite), SCFG).render(
+        ego, tgt)[1].astype(float)[body].mean()  # and the body darker than by day
+    assert (off[lamp][:, 2] - off[lamp][:, :2].max(axis=1)).mean() > 80
+    # braking: brighter still, towards white (over-exposed)
+    assert on[lamp].mean() > off[lamp].mean() + 40
+
+
+@needs_pictures
+@pytest.mark.skipif(importlib.util.find_spec("onnxruntime") is None or not MODEL.is_file(),
+                    reason="needs onnxruntime and ../shared/models/yolox_nano_416.onnx")
+def test_the_real_detector_finds_the_night_target_within_the_beams_reach():
+    # what YOLOX makes of the night composites: the car in the low beams is found; what the
+    # beams do not reach it does not see (so a night run depends on the beam's range)
+    from vcas.ingest import stitch
+
+    cs = CameraSensor(RIG, CameraConfig(sprite=0), SCFG, night=True)
+    det = cs.make_detector()
+    ego = EgoState(0.0, 10.0)
+    found = {}
+    for x in (8.0, 15.0, 20.0, 60.0):
+        tgt = TargetState(0.0, x, 0.0, 0.0, 0.0, False)
+        d = det.detect(stitch(cs.render(ego, tgt), (640, 360), 0.0, 1))
+        (t,) = [q for q in ObjectsSensor(SCFG, RIG).truth(ego, tgt) if q.camera_id == 1]
+        box = np.array(t.xyxy) + [640, 0, 640, 0]
+        ious = [_iou(b, box) for b in d.xyxy]
+        found[x] = max(ious, default=0.0) >= 0.5
+    assert found == {8.0: True, 15.0: True, 20.0: True, 60.0: False}
+
+
+def _iou(a, b):
+    iw = max(0.0, min(a[2], b[2]) - max(a[0], b[0]))
+    ih = max(0.0, min(a[3], b[3]) - max(a[1], b[1]))
+    inter = iw * ih
+    return inter / ((a[2] - a[0]) * (a[3] - a[1]) + (b[2] - b[0]) * (b[3] - b[1]) - inter)
+
+
+@needs_pictures
+@pytest.mark.parametrize("sprite", [0, 1, 2])
+@pytest.mark.parametrize("x", [10.0, 25.0])
+def test_by_night_a_braking_photo_real_car_is_seen_against_its_own_tail_lamps(sprite, x):
+    # the annotated cars have no CHMSL, and by night their tail lamps are lit in every frame:
+    # one picture cannot tell braking from tail lamps, the rise against the track's own lamps a
+    # second ago does (vcas.brakelight: the rise cue); tail lamps alone never read as braking
+    from vcas.brakelight import BrakeLightAnalyzer
+
+    cs = CameraSensor(RIG, CameraConfig(sprite=sprite), SCFG, night=True)
+    an = BrakeLightAnalyzer()
+    ego = EgoState(0.0, 10.0)
+    states = []
+    for k in range(60):  # 1.2 s tail lamps, then 0.8 s braking, at 30 frames/s
+        t = k / 30
+        tgt = TargetState(t, x, 0.0, 0.0, 0.0, t >= 1.2)
+        x1, y1, x2, y2 = cs.rear_box(1, ego, tgt)
+        frame = np.hstack(cs.render(ego, tgt))
+        states.append(an.update([1], np.array([[x1 + 640, y1, x2 + 640, y2]]), [1], frame,
+                                timestamp_s=t)[1].state)
+    assert an.night
+    assert set(states[:36]) == {"off"}
+    assert set(states[40:]) == {"on"}  # from the debounce's third lit frame on
+
+
+@needs_pictures
+@pytest.mark.skipif(importlib.util.find_spec("onnxruntime") is None or not MODEL.is_file(),
+                    reason="needs onnxruntime and ../shared/models/yolox_nano_416.onnx")
+def test_a_night_run_on_the_camera_sensor_reads_the_night_frames(tmp_path, monkeypatch):
+    # half a second of following at 2 s headway (27.8 m) at night: the camera sensor draws the
+    # night scene, the real detector finds the car in the beams, nothing brakes
+    from hil import camera as cam_mod
+    from hil.runner import RunOptions, run
+
+    seen = []
+    orig = cam_mod.CameraSensor.render
+
+    def render(self, ego, tgt):
+        seen.append(self.night)
+        return orig(self, ego, tgt)
+
+    monkeypatch.setattr(cam_mod.CameraSensor, "render", render)
+    scn = apply_overrides(get_scenario("fa-following-2s"), ["night=true", "duration_s=0.5"])
+    rep = run(RunOptions(scn, tmp_path, sensor="camera", plot=False))
+    assert seen and all(seen) and rep["params"]["night"] is True
+    assert rep["brake_request_frames"] == 0 and not rep["false_warning"]
+    b = rep["detection_quality"]["bins"]["20-40m"]
+    assert b["truths"] >= 10 and b["recall"] >= 0.9

@@ -17,7 +17,6 @@ from hil.sweep import SUITE_SENSORS, plan
 from hil.world import EgoState, TargetState
 from vcas.brakelight import BrakeLightAnalyzer, analyze_rear, scene_value
 from vcas.cli import main
-from vcas.errors import UserError
 from vcas.geometry import default_rig
 
 RIG = default_rig()
@@ -167,13 +166,6 @@ def test_night_is_another_test_than_day():
     day = get_scenario("ccrs")
     assert motion_signature(day) != motion_signature(replace(day, night=True))
     assert apply_overrides(day, ["night=true"]).night is True
-
-
-def test_the_camera_sensor_refuses_a_night_scenario_in_one_line(tmp_path):
-    scn = apply_overrides(get_scenario("ccrs"), ["night=true"])
-    with pytest.raises(UserError, match="camera sensor has no night scene") as e:
-        run(RunOptions(scn, tmp_path / "x", sensor="camera"))
-    assert "\n" not in str(e.value) and not (tmp_path / "x").exists()
 
 
 # -- closed loop --------------------------------------------------------------------------------

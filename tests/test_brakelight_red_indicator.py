@@ -17,7 +17,7 @@ from hil.sensors import SensorConfig, truth_boxes
 from hil.world import INDICATOR_HZ, EgoState, TargetScript, TargetState
 from vcas.brakelight import (BrakeLightAnalyzer, BrakeLightConfig, RearLampObservation,
                              analyze_rear, steady_side)
-from vcas.geometry import default_rig
+from vcas.geometry import RigCalibration, default_rig
 
 CFG = BrakeLightConfig()
 RIG = default_rig()
@@ -32,7 +32,8 @@ def _box(tgt, cut_top: float = 0.0):
 
 
 def _images(rnd, t, brakes, side, x):
-    """The three camera images at ``t``: ``side`` "left" / "right" blinks red, "hazard" both."""
+    """The images of ``rnd``'s cameras at ``t``: ``side`` "left" / "right" blinks red, "hazard"
+    both."""
     on = (t * INDICATOR_HZ) % 1.0 < 0.5
     if side != "hazard":
         return rnd.render(EGO, TargetState(t, x, 0.0, 0.0, 0.0, brakes, side if on else "", side))
@@ -43,17 +44,26 @@ def _images(rnd, t, brakes, side, x):
     return [np.where(half, ia, ib) for ia, ib in zip(a, b)]
 
 
+CENTRE = RigCalibration((RIG.cameras[1],))  # the centre camera alone (the target's)
+TILES = [(i * 640, 0, 640, 360) for i in range(3)]
+
+
 def _sequence(night: bool, brakes: bool, side: str, x: float = 15.0, cut_top: float = 0.0,
               seconds: float = 3.0):
-    rnd = SceneRenderer(RIG, RenderConfig(night=night, glare=False, red_indicators=True))
+    """The analyser's state, frame by frame, of the target at ``x`` m: only the centre camera is
+    drawn, the side tiles are blank and marked not ok (left out of the day / night check)."""
+    rnd = SceneRenderer(CENTRE, RenderConfig(night=night, glare=False, red_indicators=True))
     an = BrakeLightAnalyzer()
+    blank = np.zeros((360, 640, 3), np.uint8)
     out = []
     for k in range(int(seconds * 30)):
         t = k / 30
         x1, y1, x2, y2 = _box(TargetState(t, x, 0.0, 0.0, 0.0, brakes), cut_top)
-        frame = np.hstack(_images(rnd, t, brakes, side, x))
+        frame = np.hstack([blank, *_images(rnd, t, brakes, side, x), blank])
         out.append(an.update([1], np.array([[x1 + 640, y1, x2 + 640, y2]]), [1], frame,
-                             timestamp_s=t)[1])
+                             tile_ok={0: False, 1: True, 2: False}, timestamp_s=t,
+                             tiles=TILES)[1])
+    assert an.night == night
     return out
 
 

@@ -31,6 +31,13 @@ What a frame is made of, per camera tile:
 * **Camera**: optical blur (Gaussian, ``blur_sigma_px``) and sensor noise (Gaussian,
   ``noise_sigma``, seeded from ``sensor.seed``, new in every frame, so a still scene is never
   two identical frames for the freeze detector).
+* **By night** (``night=True``, from ``Scenario.night``): the same frame in the ego's low beams
+  (the render sensor's model, :meth:`hil.render.SceneRenderer.illumination`): each row of the
+  road still times the beam's light at the distance it shows (the ambient above the horizon),
+  the car times the light at its range, its lamp rectangles painted self-luminous (tail lamps
+  lit in every frame, brake lamps over-exposed), the side cameras' night road and the oncoming
+  headlights of the render sensor, and ``night_noise_sigma`` for the noise. A model built from
+  day pictures: no night photograph of a car was available.
 
 A missing ``../shared`` (``camera.shared_dir``) is one line naming what is missing.
 """

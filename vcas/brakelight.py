@@ -47,7 +47,12 @@ By night (``lamp_rate = "night"``, the default; ``"always"``: by day too) the an
 measures, in each crop it analyses, the separation of the tail-lamp pair's weighted centres
 (:attr:`BrakeLightAnalyzer.separations`), from which :mod:`vcas.lamp_scale` derives a closing
 rate and acceleration. With the frame's timestamp the amber lamps of each crop also feed the
-track's turn-indicator detection (:func:`blinking`: left, right, hazard).
+track's turn-indicator detection (:func:`blinking`: left, right, hazard). Red indicators (the
+tail lamp itself flashing on one side, as on many US cars): a pair whose lamps differ by
+``red_indicator_min_dv_u8`` is one lamp lit alone and reads as the other (step 4b,
+:func:`steady_side`); over time each lamp's lit state goes through :func:`blinking` too, the
+lamp that blinks while the other does not is the indicator and the steady one decides the
+brake, both blinking are hazard lights and the CHMSL alone decides.
 The analysis is capped at ``max_analyses_per_frame`` crops per frame: the tracks in the ego
 corridor first, nearest first; what is left of the budget goes to the other tracks in turn, frame
 after frame. A track not analysed in a frame keeps its last state.

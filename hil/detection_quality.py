@@ -173,19 +173,22 @@ def beside_table(objects_rows: list[dict], camera_rows: list[dict]) -> tuple[lis
         rows.append({"run": c["run"], "family": c.get("family"),
                      **{f"{k}_{tag}": r.get(k) for tag, r in (("objects", o), ("camera", c))
                         for k in ("outcome", "impact_speed_kmh", "first_brake_ttc_s",
-                                  "false_activation")},
+                                  "false_activation", "false_warning")},
                      "first_detected_range_m": c.get("first_detected_range_m")})
     head = ("| run | objects: outcome | impact km/h | first brake TTC s | false act. | "
-            "camera: outcome | impact km/h | first brake TTC s | false act. | "
-            "first detected at m |")
-    lines = [head, "|" + "---|" * 10]
+            "false warn. | camera: outcome | impact km/h | first brake TTC s | false act. | "
+            "false warn. | first detected at m |")
+    lines = [head, "|" + "---|" * 12]
+
+    def yes_no(v) -> str:
+        return "-" if v is None else ("yes" if v else "no")
+
     for r in rows:
         cells = [r["run"]]
         for tag in ("objects", "camera"):
-            fa = r[f"false_activation_{tag}"]
             cells += [str(r[f"outcome_{tag}"] or "-"), _cell(r[f"impact_speed_kmh_{tag}"], "{:.1f}"),
-                      _cell(r[f"first_brake_ttc_s_{tag}"]),
-                      "-" if fa is None else ("yes" if fa else "no")]
+                      _cell(r[f"first_brake_ttc_s_{tag}"]), yes_no(r[f"false_activation_{tag}"]),
+                      yes_no(r[f"false_warning_{tag}"])]
         cells.append(_cell(r["first_detected_range_m"], "{:.1f}"))
         lines.append("| " + " | ".join(cells) + " |")
     return rows, "\n".join(lines)

@@ -121,13 +121,24 @@ def test_pool_sums_counts_and_recomputes_rates():
 
 def test_the_sweep_table_puts_both_sensors_of_a_run_side_by_side():
     obj = [{"run": "ccrs-10", "outcome": "avoided", "impact_speed_kmh": 0.0,
-            "first_brake_ttc_s": 1.2, "false_activation": None}]
+            "first_brake_ttc_s": 1.2, "false_activation": None},
+           {"run": "fa-x", "outcome": "no brake request", "impact_speed_kmh": 0.0,
+            "first_brake_ttc_s": None, "false_activation": False, "false_warning": False}]
     cam = [{"run": "ccrs-10", "family": "CCRs", "outcome": "collision", "impact_speed_kmh": 7.5,
-            "first_brake_ttc_s": 0.4, "false_activation": None, "first_detected_range_m": 12.0}]
+            "first_brake_ttc_s": 0.4, "false_activation": None, "first_detected_range_m": 12.0},
+           {"run": "fa-x", "family": "false-activation", "outcome": "no brake request",
+            "impact_speed_kmh": 0.0, "first_brake_ttc_s": None, "false_activation": False,
+            "false_warning": True, "first_detected_range_m": 40.0}]
     rows, md = beside_table(obj, cam)
     assert rows[0]["outcome_objects"] == "avoided" and rows[0]["outcome_camera"] == "collision"
-    line = md.splitlines()[2]
-    assert line == "| ccrs-10 | avoided | 0.0 | 1.20 | - | collision | 7.5 | 0.40 | - | 12.0 |"
+    lines = md.splitlines()
+    assert lines[0].count("|") == len(lines[1].split("|")) - 1 == 13
+    assert lines[2] == ("| ccrs-10 | avoided | 0.0 | 1.20 | - | - | collision | 7.5 | 0.40 | - | "
+                        "- | 12.0 |")
+    # a false-activation case: no brake either way, but the camera's detector warned
+    assert lines[3] == ("| fa-x | no brake request | 0.0 | - | no | no | no brake request | 0.0 | "
+                        "- | no | yes | 40.0 |")
+    assert rows[1]["false_warning_camera"] is True and rows[1]["false_warning_objects"] is False
 
 
 def test_a_render_run_reports_the_oracle_s_detection_quality_and_objects_none(tmp_path):

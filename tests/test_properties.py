@@ -37,7 +37,13 @@ def dynamics(counter, speed_raw=5000):
 
 # one firmware step: (dt_ms, genuine frame kept?, its mode/target/signals, extra frames)
 _extra = st.one_of(
-    st.tuples(st.just("garbage"), st.binary(min_size=0, max_size=9)),
+    # garbage: bytes that are no E2E-valid request. One random 8-byte payload in 256 carries
+    # the Profile 2 CRC of its own counter: that is a valid frame of another sender, and two of
+    # them interleaved with ours are a second sender, which the ECU latches on by design
+    # (tests/test_ecu_foreign.py); found by the slow profile, which drew the same such payload
+    # in two cycles
+    st.tuples(st.just("garbage"), st.binary(min_size=0, max_size=9).filter(
+        lambda b: not (len(b) == REQ.length and check_crc(REQ, b)))),
     st.tuples(st.just("crcbad"), st.integers(0, 15)),
     st.tuples(st.just("range"), st.sampled_from(["CONFIDENCE", "PWM_DUTY", "REASON", "MODE",
                                                  "TARGET"])),
@@ -194,3 +200,24 @@ def test_e2e_usable_only_for_a_frame_that_continues_the_reference_in_time(frames
         if timed_out and good_crc:
             assert status is E2EStatus.INITIAL
     assert sum(rx.counts.values()) == len(frames) + rx.counts["NODATA"]
+
+
+def test_a_random_payload_that_passes_the_crc_twice_is_a_second_sender():
+    # the slow profile's draw that the garbage strategy now leaves out: an 8-byte payload whose
+    # byte 0 happens to be the Profile 2 CRC of its counter (8), sent twice beside our frames
+    # 9, 10, 11: a valid sequence interleaved with ours, so the ECU latches FAULT on a second
+    # sender, the fail-safe reaction (no brake from a bus someone else writes on)
+    payload = bytes.fromhex("fce8795e54689a96")
+    assert check_crc(REQ, payload)
+    ecu = BrakeEcu(DB)
+    t = 100.0
+    ecu.step(t, [])
+    t += 0.06
+    ecu.step(t, [])
+    for k in range(12):
+        t = round(t + 0.01, 6)
+        frames = [dynamics(k % 16)] + ([request(k, 0, 0)] if k >= 9 else []) \
+            + ([Frame(REQ.frame_id, payload)] if k >= 10 else [])
+        ecu.step(t, frames)
+        assert ecu.state == ("FAULT" if k == 11 else "STANDBY")
+    assert ecu.dtc == "FOREIGN_SEQUENCE" and ecu.commanded_decel_mps2 == 0.0

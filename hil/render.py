@@ -302,48 +302,32 @@ class SceneRenderer:
             self._fill(img, ci, rear(y0 - 0.05, y0 - 0.3, 0.0, 0.32), paint((25, 25, 25)))
         tails = [rear(yl - 0.04, yl - 0.36, 0.74, 0.94), rear(yr + 0.36, yr + 0.04, 0.74, 0.94)]
         chmsl = rear(yc + 0.22, yc - 0.22, h - 0.07, h - 0.02)
+        bright = [lamps_on, lamps_on]  # each tail lamp lit as a brake lamp, left and right
         if cfg.red_indicators and indicating:  # the tail lamp of that side is the indicator
-            bright = [bool(indicator == "left") if indicating == "left" else lamps_on,
-                      bool(indicator == "right") if indicating == "right" else lamps_on]
-            self._red_lamps(img, ci, tails, chmsl, bright, lamps_on)
-            return
-        if indicator:  # the lit turn indicator, below the tail lamp of its side
+            bright[0 if indicating == "left" else 1] = indicator == indicating
+        elif indicator:  # the lit turn indicator, below the tail lamp of its side
             y0 = yl - 0.04 if indicator == "left" else yr + 0.30
             self._glow(img, ci, [rear(y0, y0 - 0.26, 0.56, 0.68)],
                        cfg.night_indicator_bgr if cfg.night else cfg.indicator_bgr,
                        cfg.night_lamp_glow if cfg.night else cfg.tail_lamp_glow)
-        if cfg.night:
-            if lamps_on:
-                self._glow(img, ci, tails + [chmsl], cfg.night_lamp_on_bgr, cfg.night_lamp_glow)
-            else:  # tail lamps lit, the CHMSL (no tail function) dark
-                self._fill(img, ci, chmsl, cfg.night_chmsl_off_bgr)
-                self._glow(img, ci, tails, cfg.tail_lamp_bgr, cfg.tail_lamp_glow)
-            return
-        lamps = tails + [chmsl]
-        if not lamps_on:
-            for p in lamps:
-                self._fill(img, ci, p, cfg.lamp_off_bgr)
-            return
-        self._glow(img, ci, lamps, cfg.lamp_on_bgr, cfg.lamp_glow)
+        self._lamps(img, ci, tails, chmsl, bright, lamps_on)
 
-    def _red_lamps(self, img, ci: int, tails, chmsl, bright: list, brakes: bool) -> None:
-        """Each tail lamp lit as a brake lamp or not (``bright``, left and right), the CHMSL by
-        ``brakes``: as :meth:`_target` draws them, lamp by lamp."""
+    def _lamps(self, img, ci: int, tails, chmsl, bright: list, brakes: bool) -> None:
+        """The tail lamps, each lit as a brake lamp or not (``bright``, left and right), and the
+        CHMSL, lit by ``brakes``: by day unlit lamps dim red; by night unlit tail lamps lit as
+        tail lamps and an unlit CHMSL (no tail function) dark; lit ones bright with a glow."""
         cfg = self.config
         lit = [p for p, b in zip(tails, bright) if b] + ([chmsl] if brakes else [])
         dim = [p for p, b in zip(tails, bright) if not b]
         if cfg.night:
             if not brakes:
                 self._fill(img, ci, chmsl, cfg.night_chmsl_off_bgr)
-            if dim:
-                self._glow(img, ci, dim, cfg.tail_lamp_bgr, cfg.tail_lamp_glow)
-            if lit:
-                self._glow(img, ci, lit, cfg.night_lamp_on_bgr, cfg.night_lamp_glow)
+            self._glow(img, ci, dim, cfg.tail_lamp_bgr, cfg.tail_lamp_glow)
+            self._glow(img, ci, lit, cfg.night_lamp_on_bgr, cfg.night_lamp_glow)
             return
         for p in dim + ([] if brakes else [chmsl]):
             self._fill(img, ci, p, cfg.lamp_off_bgr)
-        if lit:
-            self._glow(img, ci, lit, cfg.lamp_on_bgr, cfg.lamp_glow)
+        self._glow(img, ci, lit, cfg.lamp_on_bgr, cfg.lamp_glow)
 
     def _glow(self, img, ci: int, lamps_m, color, glow: float) -> None:
         """Lit lamps: a blurred halo of weight ``glow`` under the crisp lamps, limited to the

@@ -288,6 +288,11 @@ def _lin(v: float, lo: float, hi: float) -> float:
     return float(min(1.0, max(0.0, (v - lo) / (hi - lo))))
 
 
+def _lit(value_u8: float, cfg: BrakeLightConfig) -> bool:
+    """A lamp of this brightness V is lit as a brake lamp: half way from unlit to lit."""
+    return _lin(value_u8, cfg.unlit_value_u8, cfg.lit_value_u8) >= 0.5
+
+
 def _static_score(pair_v: float | None, chmsl_v: float | None, night: bool,
                   cfg: BrakeLightConfig) -> float:
     """Step 5 without history: the pair's and the CHMSL's cues (None: not seen)."""
@@ -452,8 +457,7 @@ def analyze_rear(crop_bgr: np.ndarray, config: BrakeLightConfig = BrakeLightConf
         vl, vr = float(p75[i]), float(p75[j])
         el, er = float(v_sum[i] / 255.0 / (W * H)), float(v_sum[j] / 255.0 / (W * H))
         if abs(vl - vr) >= cfg.red_indicator_min_dv_u8:
-            braking = chmsl is not None and _lin(chmsl_v, cfg.unlit_value_u8,
-                                                 cfg.lit_value_u8) >= 0.5
+            braking = chmsl is not None and _lit(chmsl_v, cfg)
             left_bright = vl > vr
             red_side = "left" if left_bright != braking else "right"
 
@@ -546,6 +550,21 @@ def blinking(samples: Iterable[tuple[float, bool]], now_s: float,
     return now_s - runs[-1][1] <= hi
 
 
+def _blinking_sides(samples: deque, now_s: float, last_event_s: float | None,
+                    config: BrakeLightConfig) -> tuple[bool, bool]:
+    """Whether the left and the right lamp of ``samples`` (``(t_s, left lit, right lit)``, in
+    time order; trimmed here to the indicator window) blink now (:func:`blinking`). Nothing
+    blinks where ``last_event_s`` (the last sample that could start a phase) lies before the
+    window."""
+    cfg = config
+    while samples and now_s - samples[0][0] > cfg.indicator_window_s + 1e-9:
+        samples.popleft()
+    if last_event_s is None or now_s - last_event_s > cfg.indicator_window_s:
+        return False, False
+    return (blinking(((t, lf) for t, lf, _ in samples), now_s, cfg),
+            blinking(((t, rt) for t, _, rt in samples), now_s, cfg))
+
+
 class _TrackLamp:
     __slots__ = ("state", "score", "streak", "baseline", "source", "public", "amber",
                  "amber_seen_s", "indicator", "red", "red_change_s", "red_blink")
@@ -563,7 +582,7 @@ class _TrackLamp:
         # the pair's lamps one by one, lit as brake lamps or not: (t_s, left lit, right lit)
         self.red: deque = deque(maxlen=256)
         self.red_change_s: float | None = None  # the last analysis in which one of them changed
-        self.red_blink = ""  # "left" | "right" | "both" | "": the red lamps that blink now
+        self.red_blink = (False, False)  # the red lamps that blink now, left and right
 
 
 class BrakeLightAnalyzer:
@@ -633,14 +652,14 @@ class BrakeLightAnalyzer:
         if timestamp_s is not None:
             self._indicate(track_id, timestamp_s, obs)
         s = self._tracks.get(int(track_id))
-        blink = s.red_blink if s else ""
-        if blink == "both":  # red hazard lights: the pair says nothing, the CHMSL alone decides
+        blink_l, blink_r = s.red_blink if s else (False, False)
+        if blink_l and blink_r:  # red hazard lights: the pair says nothing, the CHMSL decides
             v = obs.chmsl_value_u8 if obs.chmsl else None
             obs = dataclasses.replace(obs, pair_value_u8=v or 0.0,
                                       score=_static_score(v, v, obs.night, cfg))
             return self.observe(track_id, obs.score, "classical"), obs
-        if blink:  # a red indicator: the brake lamps are the other lamp (and the CHMSL)
-            obs = steady_side(obs, blink, cfg)
+        if blink_l or blink_r:  # a red indicator: the brake lamps are the other lamp and CHMSL
+            obs = steady_side(obs, "left" if blink_l else "right", cfg)
         score = observation_score(obs, s.baseline if s else None, cfg)
         return self.observe(track_id, score, "classical", obs.energy), obs
 
@@ -722,7 +741,8 @@ class BrakeLightAnalyzer:
         return out
 
     def _indicate(self, track_id: int, t_s: float, obs: RearLampObservation) -> None:
-        """The track's indicator from the amber lamps of its crops over time."""
+        """The track's indicator from the amber lamps of its crops over time, and from its red
+        lamps (red indicators: :meth:`_red_lamps`)."""
         cfg = self.config
         s = self._tracks.setdefault(int(track_id), _TrackLamp())
         lit_l = obs.amber_left_frac >= cfg.indicator_min_frac
@@ -730,16 +750,10 @@ class BrakeLightAnalyzer:
         s.amber.append((float(t_s), lit_l, lit_r))
         if lit_l or lit_r:
             s.amber_seen_s = float(t_s)
-        while s.amber and t_s - s.amber[0][0] > cfg.indicator_window_s + 1e-9:
-            s.amber.popleft()
+        # no amber in the window (the common case): nothing blinks
+        amber_l, amber_r = _blinking_sides(s.amber, t_s, s.amber_seen_s, cfg)
         self._red_lamps(s, t_s, obs)
-        if s.amber_seen_s is None or t_s - s.amber_seen_s > cfg.indicator_window_s:
-            left = right = False  # no amber in the window (the common case): nothing blinks
-        else:
-            left = blinking(((t, lf) for t, lf, _ in s.amber), t_s, cfg)
-            right = blinking(((t, rt) for t, _, rt in s.amber), t_s, cfg)
-        left = left or s.red_blink in ("left", "both")
-        right = right or s.red_blink in ("right", "both")
+        left, right = amber_l or s.red_blink[0], amber_r or s.red_blink[1]
         s.indicator = "hazard" if left and right else "left" if left else \
             "right" if right else "none"
 
@@ -747,23 +761,14 @@ class BrakeLightAnalyzer:
         """Red indicators: each lamp of the pair lit as a brake lamp or not, over time; a lamp
         that blinks (:func:`blinking`) while the other does not is an indicator, both blinking
         together hazard lights (``s.red_blink``). A brake lamp lights both and stays lit."""
-        cfg = self.config
         if obs.pair is not None:
-            lo, hi = cfg.unlit_value_u8, cfg.lit_value_u8
-            lit = (_lin(obs.pair_left_value_u8, lo, hi) >= 0.5,
-                   _lin(obs.pair_right_value_u8, lo, hi) >= 0.5)
+            lit = (_lit(obs.pair_left_value_u8, self.config),
+                   _lit(obs.pair_right_value_u8, self.config))
             if s.red and s.red[-1][1:] != lit:
                 s.red_change_s = float(t_s)
             s.red.append((float(t_s), *lit))
-        while s.red and t_s - s.red[0][0] > cfg.indicator_window_s + 1e-9:
-            s.red.popleft()
-        if s.red_change_s is None or t_s - s.red_change_s > cfg.indicator_window_s:
-            s.red_blink = ""  # the lamps have not changed in the window: nothing blinks
-            return
-        left = blinking(((t, lf) for t, lf, _ in s.red), t_s, cfg)
-        right = blinking(((t, rt) for t, _, rt in s.red), t_s, cfg)
-        s.red_blink = "both" if left and right else "left" if left else \
-            "right" if right else ""
+        # the lamps have not changed in the window: nothing blinks
+        s.red_blink = _blinking_sides(s.red, t_s, s.red_change_s, self.config)
 
     def classify_image(self, image: np.ndarray, box: Sequence[float] | None = None
                        ) -> tuple[BrakeLightState, RearLampObservation]:

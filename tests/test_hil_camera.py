@@ -308,6 +308,7 @@ def test_by_night_the_tail_lamps_glow_and_the_brake_lamps_glow_brighter(sprite):
 def test_the_real_detector_finds_the_night_target_within_the_beams_reach():
     # what YOLOX makes of the night composites: the car in the low beams is found; what the
     # beams do not reach it does not see (so a night run depends on the beam's range)
+    from hil.detection_quality import iou
     from vcas.ingest import stitch
 
     cs = CameraSensor(RIG, CameraConfig(sprite=0), SCFG, night=True)
@@ -319,16 +320,9 @@ def test_the_real_detector_finds_the_night_target_within_the_beams_reach():
         d = det.detect(stitch(cs.render(ego, tgt), (640, 360), 0.0, 1))
         (t,) = [q for q in ObjectsSensor(SCFG, RIG).truth(ego, tgt) if q.camera_id == 1]
         box = np.array(t.xyxy) + [640, 0, 640, 0]
-        ious = [_iou(b, box) for b in d.xyxy]
+        ious = [iou(b, box) for b in d.xyxy]
         found[x] = max(ious, default=0.0) >= 0.5
     assert found == {8.0: True, 15.0: True, 20.0: True, 60.0: False}
-
-
-def _iou(a, b):
-    iw = max(0.0, min(a[2], b[2]) - max(a[0], b[0]))
-    ih = max(0.0, min(a[3], b[3]) - max(a[1], b[1]))
-    inter = iw * ih
-    return inter / ((a[2] - a[0]) * (a[3] - a[1]) + (b[2] - b[0]) * (b[3] - b[1]) - inter)
 
 
 @needs_pictures
